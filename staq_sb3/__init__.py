@@ -1,0 +1,3 @@
+"""StaQ for Stable-Baselines3."""
+
+__version__ = "0.1.0"
