@@ -1,0 +1,127 @@
+"""Replay buffer that also stores the current policy's logits of every next state (SPEC Sec. 7)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+from staq_sb3.epmd import PolicyUpdate, apply_to_logits
+
+QFunction = Callable[[th.Tensor], th.Tensor]
+
+
+class LogitsReplayBufferSamples(NamedTuple):
+    """SB3's ``ReplayBufferSamples`` plus ``next_logits`` ``(batch, n_actions)``: ``xi_k(s')``."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    next_logits: th.Tensor
+    discounts: th.Tensor | None = None
+
+
+class LogitsReplayBuffer(ReplayBuffer):
+    """SB3 ``ReplayBuffer`` with ``next_logits`` ``(buffer_size, n_envs, n_actions)`` (float32).
+
+    ``next_logits[i, e]`` is ``xi(s')`` of the stored next observation under the *current* policy.
+    New rows get the logits the actor computed anyway (:meth:`store_next_logits`); at every policy
+    update :meth:`refresh_logits` applies the same EPMD step to all rows, exactly, with two network
+    evaluations per row whatever the memory size.
+
+    With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
+    row are those of the observation normalised with the statistics of the moment it was computed.
+    """
+
+    next_logits: np.ndarray
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError(f"LogitsReplayBuffer needs a Discrete action space, got {action_space}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.n_actions = int(action_space.n)
+        self.next_logits = np.zeros((self.buffer_size, self.n_envs, self.n_actions), dtype=np.float32)
+
+    def size(self) -> int:
+        return self.buffer_size if self.full else self.pos
+
+    def store_next_logits(self, next_logits: np.ndarray) -> None:
+        """Set the logits of the transition added last: ``(n_envs, n_actions)``."""
+        self.next_logits[(self.pos - 1) % self.buffer_size] = next_logits
+
+    def stored_next_observations(self) -> np.ndarray:
+        """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
+        n = self.size()
+        if self.optimize_memory_usage:
+            return self.observations[(np.arange(n) + 1) % self.buffer_size]
+        return self.next_observations[:n]
+
+    @th.no_grad()
+    def refresh_logits(
+        self,
+        update: PolicyUpdate,
+        q_new: QFunction,
+        q_evicted: QFunction | None,
+        env: VecNormalize | None = None,
+        chunk_size: int = 8192,
+    ) -> None:
+        """Apply a policy update to every cached logit (SPEC Sec. 7).
+
+        :param update: the EPMD step being applied to the actor.
+        :param q_new: maps a batch of observations (tensor) to the pushed network's Q-values.
+        :param q_evicted: the same for the network being evicted (``None`` if nothing is evicted).
+        :param env: the ``VecNormalize`` wrapper, if any.
+        :param chunk_size: rows evaluated per forward pass.
+        """
+        n = self.size()
+        flat_logits = self.next_logits[:n].reshape(n * self.n_envs, self.n_actions)
+        next_obs = self.stored_next_observations().reshape(n * self.n_envs, *self.obs_shape)
+        for start in range(0, n * self.n_envs, chunk_size):
+            rows = slice(start, start + chunk_size)
+            obs = self.to_torch(self._normalize_obs(next_obs[rows], env))
+            xi = self.to_torch(flat_logits[rows])
+            q_old = q_evicted(obs) if update.evicts and q_evicted is not None else None
+            flat_logits[rows] = apply_to_logits(xi, update, q_new(obs), q_old).cpu().numpy()
+        self.next_logits[:n] = flat_logits.reshape(n, self.n_envs, self.n_actions)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
+        # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        if self.optimize_memory_usage:
+            next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
+        else:
+            next_obs = self.next_observations[batch_inds, env_indices, :]
+        data: tuple[Any, ...] = (
+            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            self.actions[batch_inds, env_indices, :],
+            self._normalize_obs(next_obs, env),
+            # Only dones that are terminations, not time-limit truncations
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
+            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
+            self.next_logits[batch_inds, env_indices],
+        )
+        return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)))

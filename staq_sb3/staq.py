@@ -1,0 +1,503 @@
+"""StaQ: finite-memory entropy-regularised policy mirror descent with a stack of Q-networks."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import zipfile
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import LinearSchedule, polyak_update
+
+from staq_sb3.buffers import LogitsReplayBuffer
+from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
+from staq_sb3.policies import StaQPolicy
+from staq_sb3.stacked import StackedQNet
+
+SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
+
+BEHAVIORS = ("epsilon_softmax", "epsilon_greedy")
+TARGET_AGGS = ("mean", "min")
+TARGET_ESTIMATES = ("sample", "expected")
+
+
+class StaQ(OffPolicyAlgorithm):
+    """StaQ (finite-memory entropy-regularised Policy Mirror Descent with a stack of Q-networks).
+
+    The policy is ``pi_k = softmax(xi_k)`` with ``xi_k = sum_j w_j Q_j`` over the last ``M`` critics
+    (SPEC Sec. 2). Every ``policy_update_interval`` environment steps the current critic is frozen
+    and pushed on the stack; in between, the critic is trained by TD on the entropy-regularised
+    target of the current policy (SPEC Sec. 5). Defaults are the paper's Classic-control column
+    (App. H, Table 5; SPEC Sec. 8).
+
+    :param policy: the policy model (``"MlpPolicy"`` or :class:`~staq_sb3.policies.StaQPolicy`).
+    :param env: the environment (Discrete actions); a registered id is made for you.
+    :param learning_rate: Adam learning rate of the critic, or a schedule of the progress remaining.
+    :param buffer_size: replay capacity (transitions).
+    :param learning_starts: environment steps of uniform random actions before learning starts
+        (not specified by the paper).
+    :param batch_size: minibatch size of each gradient step.
+    :param gamma: discount factor.
+    :param train_freq: update the critic every ``train_freq`` steps (or ``(n, "episode")``).
+    :param gradient_steps: gradient steps per rollout (``-1``: as many as environment steps).
+    :param memory_size: ``M``, the number of Q-networks kept in the policy (>= 1; 1 removes the KL term).
+    :param policy_update_interval: environment steps per iteration (one policy update each).
+    :param kl_weight: ``eta``, the KL-divergence weight (>= 0).
+    :param ent_weight_initial: scaled entropy weight ``tau_bar`` at step 0 (> 0).
+    :param ent_weight_final: scaled entropy weight after ``ent_decay_steps`` (> 0).
+    :param ent_decay_steps: environment steps of the linear decay of ``tau_bar`` (``tau = tau_bar / log n``).
+    :param reward_scale: ``c``: the critic learns from ``c * r`` (reported returns are unscaled).
+    :param epsilon: probability of a uniformly random action in the behaviour policy, in [0, 1].
+    :param behavior: ``"epsilon_softmax"`` (sample ``pi``) or ``"epsilon_greedy"`` (``argmax xi``),
+        mixed with uniform actions with probability ``epsilon``.
+    :param target_agg: ``"mean"`` or ``"min"`` over the two target networks.
+    :param target_update_interval: gradient steps between hard target updates (older <- newer <- online).
+    :param weight_correction: True: the pushed network gets ``alpha / (1 - beta^M)`` (paper Eq. 13-14);
+        False: ``alpha`` (vanilla finite-memory EPMD, Eq. 9).
+    :param target_estimate: ``"sample"`` (one ``a' ~ pi``, as the paper) or ``"expected"`` (exact
+        expectation over actions) for the soft value of the next state.
+    :param max_grad_norm: gradient-norm clipping of the critic (``None``: no clipping, as the paper).
+    :param replay_buffer_class: a subclass of :class:`~staq_sb3.buffers.LogitsReplayBuffer` (default).
+    :param replay_buffer_kwargs: keyword arguments of the replay buffer.
+    :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
+    :param stats_window_size: episodes averaged in the rollout logs.
+    :param tensorboard_log: tensorboard log folder (``None``: no tensorboard).
+    :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``activation_fn``, ...).
+    :param verbose: 0 silent, 1 info, 2 debug.
+    :param seed: seed of the pseudo-random generators.
+    :param device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
+    :param _init_setup_model: build the networks at construction.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": StaQPolicy}
+    policy: StaQPolicy
+    replay_buffer: LogitsReplayBuffer
+    actor: StackedQNet
+
+    def __init__(
+        self,
+        policy: str | type[StaQPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 50_000,
+        learning_starts: int = 1000,
+        batch_size: int = 256,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        memory_size: int = 300,
+        policy_update_interval: int = 5000,
+        kl_weight: float = 20.0,
+        ent_weight_initial: float = 2.0,
+        ent_weight_final: float = 0.4,
+        ent_decay_steps: int = 500_000,
+        reward_scale: float = 10.0,
+        epsilon: float = 0.05,
+        behavior: str = "epsilon_softmax",
+        target_agg: str = "mean",
+        target_update_interval: int = 200,
+        weight_correction: bool = True,
+        target_estimate: str = "sample",
+        max_grad_norm: float | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_hyperparameters(
+            memory_size=memory_size,
+            policy_update_interval=policy_update_interval,
+            kl_weight=kl_weight,
+            ent_weight_initial=ent_weight_initial,
+            ent_weight_final=ent_weight_final,
+            ent_decay_steps=ent_decay_steps,
+            epsilon=epsilon,
+            behavior=behavior,
+            target_agg=target_agg,
+            target_update_interval=target_update_interval,
+            target_estimate=target_estimate,
+            gamma=gamma,
+            batch_size=batch_size,
+            buffer_size=buffer_size,
+            policy_kwargs=policy_kwargs,
+        )
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            1.0,  # SB3's polyak tau: StaQ's targets are hard copies
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise=None,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=None,  # checked in _setup_model, with a clearer message
+            support_multi_env=True,
+        )
+        self.memory_size = memory_size
+        self.policy_update_interval = policy_update_interval
+        self.kl_weight = kl_weight
+        self.ent_weight_initial = ent_weight_initial
+        self.ent_weight_final = ent_weight_final
+        self.ent_decay_steps = ent_decay_steps
+        self.reward_scale = reward_scale
+        self.epsilon = epsilon
+        self.behavior = behavior
+        self.target_agg = target_agg
+        self.target_update_interval = target_update_interval
+        self.weight_correction = weight_correction
+        self.target_estimate = target_estimate
+        self.max_grad_norm = max_grad_norm
+        # Iteration bookkeeping (saved with the model)
+        self._n_policy_updates = 0
+        self._next_policy_update = policy_update_interval
+        # Logits of self._last_obs under the current policy; recomputed when None (not saved)
+        self._last_logits: th.Tensor | None = None
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- setup -------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        if not isinstance(self.action_space, spaces.Discrete):
+            raise ValueError(
+                f"StaQ needs a Discrete action space, got {self.action_space}; for a continuous "
+                "control task, discretise it (e.g. staq_sb3.envs.DiscretizedActionWrapper)"
+            )
+        if self.action_space.n < 2:
+            raise ValueError(f"StaQ needs at least 2 actions, got action_space={self.action_space}")
+        if isinstance(self.observation_space, spaces.Dict):
+            raise ValueError("StaQ's MlpPolicy needs a Box/Discrete/MultiBinary observation space, got a Dict space")
+        if self.replay_buffer_class is None:
+            self.replay_buffer_class = LogitsReplayBuffer
+        elif not issubclass(self.replay_buffer_class, LogitsReplayBuffer):
+            raise ValueError(
+                f"replay_buffer_class must subclass LogitsReplayBuffer (it stores next-state logits), got {self.replay_buffer_class}"
+            )
+        self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
+        super()._setup_model()
+        self._create_aliases()
+        self._ent_schedule = LinearSchedule(self.ent_weight_initial, self.ent_weight_final, 1.0)
+
+    def _create_aliases(self) -> None:
+        self.actor = self.policy.actor
+        self.q_net = self.policy.q_net
+        self.q_net_targets = self.policy.q_net_targets
+
+    # -- schedules ---------------------------------------------------------------------------
+    @property
+    def scaled_ent_weight(self) -> float:
+        """``tau_bar``: linear from ``ent_weight_initial`` to ``ent_weight_final`` over ``ent_decay_steps`` steps."""
+        if self.ent_decay_steps == 0:
+            return self.ent_weight_final
+        return self._ent_schedule(1.0 - min(self.num_timesteps / self.ent_decay_steps, 1.0))
+
+    @property
+    def ent_weight(self) -> float:
+        """``tau_k = tau_bar_k / log(n)`` (SPEC Sec. 1)."""
+        return entropy_weight(self.scaled_ent_weight, int(self.action_space.n))
+
+    # -- acting ------------------------------------------------------------------------------
+    def _behavior_actions(self, xi: th.Tensor) -> np.ndarray:
+        """Actions of the behaviour policy (SPEC Sec. 4) for logits ``xi`` ``(n, n_actions)``."""
+        if self.behavior == "epsilon_greedy":
+            actions = xi.argmax(dim=1)
+        else:
+            actions = th.distributions.Categorical(logits=xi).sample()
+        actions_np = actions.cpu().numpy()
+        explore = np.random.rand(len(actions_np)) < self.epsilon
+        if explore.any():
+            actions_np[explore] = np.random.randint(int(self.action_space.n), size=int(explore.sum()))
+        return actions_np
+
+    @th.no_grad()
+    def _logits_of(self, obs: np.ndarray) -> th.Tensor:
+        obs_tensor, _ = self.policy.obs_to_tensor(obs)
+        return self.policy.logits(obs_tensor)
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.num_timesteps < learning_starts:
+            actions = np.array([self.action_space.sample() for _ in range(n_envs)])
+        else:
+            if self._last_logits is None:
+                assert self._last_obs is not None, "self._last_obs was not set"
+                self._last_logits = self._logits_of(self._last_obs)  # type: ignore[arg-type]
+            actions = self._behavior_actions(self._last_logits)
+        return actions, actions
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        # xi of the next states: the logits of new_obs serve both the buffer and the next action
+        logits = self._logits_of(new_obs)  # type: ignore[arg-type]
+        self._last_logits = logits
+        next_logits = logits.cpu().numpy()
+        ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
+        if ended:
+            # After a reset, new_obs is the next episode's first observation: use the final one
+            next_logits = next_logits.copy()
+            terminal = np.stack([infos[i]["terminal_observation"] for i in ended])
+            next_logits[ended] = self._logits_of(terminal).cpu().numpy()
+        assert isinstance(replay_buffer, LogitsReplayBuffer)
+        replay_buffer.store_next_logits(next_logits)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """``argmax xi`` if deterministic, else an action of the behaviour policy (with epsilon)."""
+        if deterministic:
+            return self.policy.predict(observation, state, episode_start, deterministic=True)
+        with th.no_grad():
+            obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
+            actions = self._behavior_actions(self.policy.logits(obs_tensor))
+        return (actions if vectorized else actions[0]), state
+
+    # -- learning ----------------------------------------------------------------------------
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        tau = self.ent_weight
+        losses = []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            with th.no_grad():
+                y = self._td_target(data.next_observations, data.next_logits, data.rewards, data.dones, tau)
+            q = self.q_net(data.observations).gather(1, data.actions.long())
+            loss = F.mse_loss(q, y)
+            losses.append(loss.item())
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            self._n_updates += 1
+            if self._n_updates % self.target_update_interval == 0:
+                self._update_targets()
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", float(np.mean(losses)) if losses else float("nan"))
+        if self.num_timesteps >= self._next_policy_update:
+            self._policy_update()
+
+    def _td_target(
+        self, next_obs: th.Tensor, next_logits: th.Tensor, rewards: th.Tensor, dones: th.Tensor, tau: float
+    ) -> th.Tensor:
+        """``y = c r + gamma (1 - done) V(s')`` with the soft value of ``pi_k`` (SPEC Sec. 5), ``(batch, 1)``."""
+        features = self.policy.features(next_obs)
+        q_targets = th.stack([target.q_net(features) for target in self.q_net_targets])
+        q_next = q_targets.mean(dim=0) if self.target_agg == "mean" else q_targets.min(dim=0).values
+        log_pi = F.log_softmax(next_logits, dim=1)
+        soft_q = q_next - tau * log_pi  # Q(s', a') - tau log pi(a'|s')
+        if self.target_estimate == "sample":
+            next_actions = th.distributions.Categorical(logits=next_logits).sample().unsqueeze(1)
+            v_next = soft_q.gather(1, next_actions)  # one sample a' ~ pi_k (the paper)
+        else:
+            v_next = (log_pi.exp() * soft_q).sum(dim=1, keepdim=True)  # exact expectation
+        return self.reward_scale * rewards + self.gamma * (1.0 - dones) * v_next
+
+    def _update_targets(self) -> None:
+        """Hard update of the twin targets: the older takes the newer, the newer takes the online critic."""
+        older, newer = self.q_net_targets
+        polyak_update(newer.parameters(), older.parameters(), 1.0)
+        polyak_update(self.q_net.parameters(), newer.parameters(), 1.0)
+
+    @th.no_grad()
+    def _policy_update(self) -> None:
+        """End of iteration k: push the critic on the stack and update every cached logit (SPEC Sec. 2, 7)."""
+        tau = self.ent_weight
+        update = policy_update(
+            self.actor.weights,
+            tau=tau,
+            eta=self.kl_weight,
+            memory_size=self.memory_size,
+            weight_correction=self.weight_correction,
+        )
+        self.q_net.set_training_mode(False)
+        evicted_slot = self.actor.oldest_slot if update.evicts else None
+        rows = self._diagnostic_rows()
+        logits_before = th.as_tensor(self.replay_buffer.next_logits[rows])
+
+        def q_evicted(obs: th.Tensor) -> th.Tensor:
+            assert evicted_slot is not None
+            return self.actor.slot_q_values(evicted_slot, self.policy.features(obs))
+
+        self.replay_buffer.refresh_logits(update, self.q_net, q_evicted, env=self._vec_normalize_env)
+        self.actor.apply_policy_update(update, self.q_net)
+        self._last_logits = None
+        self._n_policy_updates += 1
+        while self._next_policy_update <= self.num_timesteps:
+            self._next_policy_update += self.policy_update_interval
+
+        logits_after = th.as_tensor(self.replay_buffer.next_logits[rows])
+        log_p_new = F.log_softmax(logits_after, dim=-1)
+        log_p_old = F.log_softmax(logits_before, dim=-1)
+        kl = (log_p_new.exp() * (log_p_new - log_p_old)).sum(-1).mean()
+        entropy = -(log_p_new.exp() * log_p_new).sum(-1).mean()
+        _, beta = mirror_descent_coefficients(tau, self.kl_weight)
+        self.logger.record("train/policy_updates", self._n_policy_updates)
+        self.logger.record("train/stack_size", len(self.actor))
+        self.logger.record("train/tau", tau)
+        self.logger.record("train/scaled_ent_weight", self.scaled_ent_weight)
+        self.logger.record("train/beta", beta)
+        self.logger.record("train/policy_entropy", float(entropy))
+        self.logger.record("train/kl", float(kl))
+
+    def _diagnostic_rows(self, n: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """A replay batch (row, env) of stored next states on which the KL and entropy are logged."""
+        size = self.replay_buffer.size()
+        return np.random.randint(0, size, n), np.random.randint(0, self.replay_buffer.n_envs, n)
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> Any:
+        if reset_num_timesteps:
+            self._next_policy_update = self.policy_update_interval  # iterations count from step 0 again
+        self._last_logits = None  # the environment may be reset
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    def learn(
+        self: SelfStaQ,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "StaQ",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfStaQ:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # -- saving ------------------------------------------------------------------------------
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "actor", "q_net", "q_net_targets", "_last_logits", "_ent_schedule"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    @classmethod
+    def load(cls: type[SelfStaQ], path: str | pathlib.Path | Any, env: GymEnv | None = None, **kwargs: Any) -> SelfStaQ:  # type: ignore[override]
+        """Load a StaQ model saved with :meth:`save`; a file that is not a StaQ model raises ``ValueError``."""
+        if isinstance(path, (str, pathlib.Path)):
+            _check_staq_save_file(path)
+        model = super().load(path, env=env, **kwargs)
+        model._last_logits = None
+        return model
+
+
+def _check_staq_save_file(path: str | pathlib.Path) -> None:
+    path = pathlib.Path(path)
+    if not path.exists() and path.with_suffix(".zip").exists():
+        path = path.with_suffix(".zip")
+    if not path.exists():
+        raise FileNotFoundError(f"no StaQ model at {path}")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not a StaQ model (not an SB3 save file: {error})") from error
+    missing = [key for key in ("memory_size", "policy_update_interval", "kl_weight") if key not in data]
+    if missing:
+        raise ValueError(f"{path} is an SB3 save file but not a StaQ model (missing {missing})")
+
+
+def _check_hyperparameters(
+    *,
+    memory_size: int,
+    policy_update_interval: int,
+    kl_weight: float,
+    ent_weight_initial: float,
+    ent_weight_final: float,
+    ent_decay_steps: int,
+    epsilon: float,
+    behavior: str,
+    target_agg: str,
+    target_update_interval: int,
+    target_estimate: str,
+    gamma: float,
+    batch_size: int,
+    buffer_size: int,
+    policy_kwargs: dict[str, Any] | None,
+) -> None:
+    """Validate StaQ's hyperparameters up front; every message names the argument, value and range."""
+
+    def fail(name: str, value: Any, allowed: str) -> None:
+        raise ValueError(f"{name}={value!r} is invalid: {allowed}")
+
+    if isinstance(memory_size, bool) or not isinstance(memory_size, (int, np.integer)) or memory_size < 1:
+        fail("memory_size", memory_size, "expected an integer >= 1")
+    if not isinstance(policy_update_interval, (int, np.integer)) or policy_update_interval < 1:
+        fail("policy_update_interval", policy_update_interval, "expected an integer >= 1")
+    if not (isinstance(kl_weight, (int, float)) and math.isfinite(kl_weight) and kl_weight >= 0):
+        fail("kl_weight", kl_weight, "expected a finite number >= 0")
+    for name, value in (("ent_weight_initial", ent_weight_initial), ("ent_weight_final", ent_weight_final)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            fail(name, value, "expected a finite number > 0 (tau = 0 makes the policy's logits infinite)")
+    if not isinstance(ent_decay_steps, (int, np.integer)) or ent_decay_steps < 0:
+        fail("ent_decay_steps", ent_decay_steps, "expected an integer >= 0")
+    if not (isinstance(epsilon, (int, float)) and 0.0 <= epsilon <= 1.0):
+        fail("epsilon", epsilon, "expected a probability in [0, 1]")
+    if behavior not in BEHAVIORS:
+        fail("behavior", behavior, f"expected one of {BEHAVIORS}")
+    if target_agg not in TARGET_AGGS:
+        fail("target_agg", target_agg, f"expected one of {TARGET_AGGS}")
+    if target_estimate not in TARGET_ESTIMATES:
+        fail("target_estimate", target_estimate, f"expected one of {TARGET_ESTIMATES}")
+    if not isinstance(target_update_interval, (int, np.integer)) or target_update_interval < 1:
+        fail("target_update_interval", target_update_interval, "expected an integer >= 1")
+    if not 0.0 <= gamma <= 1.0:
+        fail("gamma", gamma, "expected a discount in [0, 1]")
+    if batch_size < 1:
+        fail("batch_size", batch_size, "expected an integer >= 1")
+    if buffer_size < 1:
+        fail("buffer_size", buffer_size, "expected an integer >= 1")
+    if policy_kwargs and policy_kwargs.get("memory_size", memory_size) != memory_size:
+        fail("policy_kwargs", policy_kwargs, "memory_size is StaQ's own argument, not a policy keyword")
