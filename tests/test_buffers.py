@@ -1,0 +1,71 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+
+from staq_sb3 import StaQ
+from staq_sb3.buffers import LogitsReplayBuffer
+
+FAST = dict(
+    learning_starts=50,
+    batch_size=32,
+    buffer_size=600,
+    policy_update_interval=100,
+    target_update_interval=20,
+    ent_decay_steps=1000,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+
+
+def direct_logits(model: StaQ) -> np.ndarray:
+    buffer = model.replay_buffer
+    next_obs = buffer.stored_next_observations()
+    flat = th.as_tensor(next_obs.reshape(-1, *buffer.obs_shape))
+    with th.no_grad():
+        xi = model.policy.logits(flat).numpy()
+    return xi.reshape(buffer.size(), buffer.n_envs, buffer.n_actions)
+
+
+@pytest.mark.parametrize("n_envs", [1, 4])
+def test_cache_equals_direct_forward_pass_after_many_evicting_updates(n_envs):
+    env = make_vec_env("CartPole-v1", n_envs=n_envs, seed=0)
+    model = StaQ("MlpPolicy", env, memory_size=3, seed=0, **FAST)
+    model.learn(1500)
+    assert model._n_policy_updates >= 10 and len(model.actor) == 3  # many evictions happened
+    assert model.replay_buffer.full  # rows written before and after the ring wrapped
+    cached = model.replay_buffer.next_logits[: model.replay_buffer.size()]
+    direct = direct_logits(model)
+    assert np.abs(direct).max() > 1.0  # not trivially zero
+    np.testing.assert_allclose(cached, direct, rtol=1e-4, atol=1e-4)
+
+
+def test_truncated_episode_stores_final_observation_logits():
+    env = gym.wrappers.TimeLimit(gym.make("CartPole-v1"), max_episode_steps=20)
+    model = StaQ("MlpPolicy", env, memory_size=2, seed=1, **FAST)
+    model.learn(400)
+    buffer = model.replay_buffer
+    truncated = np.flatnonzero(buffer.timeouts[: buffer.size(), 0])
+    assert len(truncated) > 0
+    np.testing.assert_allclose(
+        buffer.next_logits[truncated], direct_logits(model)[truncated], rtol=1e-4, atol=1e-4
+    )
+
+
+def test_samples_carry_the_logits_of_their_own_rows():
+    obs_space = spaces.Box(-10, 10, (2,), np.float32)
+    buffer = LogitsReplayBuffer(50, obs_space, spaces.Discrete(3), device="cpu", n_envs=2)
+    for t in range(30):
+        obs = np.full((2, 2), t, np.float32)
+        next_obs = obs + np.array([[0.5, 0.5], [0.25, 0.25]], np.float32)
+        buffer.add(obs, next_obs, np.zeros((2, 1)), np.zeros(2), np.zeros(2), [{}, {}])
+        buffer.store_next_logits(np.repeat(next_obs[:, :1], 3, axis=1) * np.array([1, 2, 3]))
+    batch = buffer.sample(64)
+    expected = batch.next_observations[:, :1] * th.tensor([1.0, 2.0, 3.0])
+    assert th.allclose(batch.next_logits, expected)
+
+
+def test_buffer_rejects_continuous_actions():
+    with pytest.raises(ValueError, match="Discrete"):
+        LogitsReplayBuffer(10, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (2,)))
