@@ -29,18 +29,20 @@ class LogitsReplayBufferSamples(NamedTuple):
 
 
 class LogitsReplayBuffer(ReplayBuffer):
-    """SB3 ``ReplayBuffer`` with ``next_logits`` ``(buffer_size, n_envs, n_actions)`` (float32).
+    """SB3 ``ReplayBuffer`` with ``next_logits`` ``(buffer_size, n_envs, n_actions)``, a float32 tensor.
 
     ``next_logits[i, e]`` is ``xi(s')`` of the stored next observation under the *current* policy.
     New rows get the logits the actor computed anyway (:meth:`store_next_logits`); at every policy
     update :meth:`refresh_logits` applies the same EPMD step to all rows, exactly, with two network
-    evaluations per row whatever the memory size.
+    evaluations per row whatever the memory size. The logits live on the buffer's device (a torch
+    tensor, unlike SB3's numpy arrays), so that on a GPU neither acting nor refreshing copies them to
+    the host.
 
     With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
     row are those of the observation normalised with the statistics of the moment it was computed.
     """
 
-    next_logits: np.ndarray
+    next_logits: th.Tensor
 
     def __init__(
         self,
@@ -64,14 +66,14 @@ class LogitsReplayBuffer(ReplayBuffer):
             handle_timeout_termination=handle_timeout_termination,
         )
         self.n_actions = int(action_space.n)
-        self.next_logits = np.zeros((self.buffer_size, self.n_envs, self.n_actions), dtype=np.float32)
+        self.next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
 
     def size(self) -> int:
         return self.buffer_size if self.full else self.pos
 
-    def store_next_logits(self, next_logits: np.ndarray) -> None:
+    def store_next_logits(self, next_logits: th.Tensor | np.ndarray) -> None:
         """Set the logits of the transition added last: ``(n_envs, n_actions)``."""
-        self.next_logits[(self.pos - 1) % self.buffer_size] = next_logits
+        self.next_logits[(self.pos - 1) % self.buffer_size] = th.as_tensor(next_logits, device=self.device)
 
     def stored_next_observations(self) -> np.ndarray:
         """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
@@ -98,15 +100,13 @@ class LogitsReplayBuffer(ReplayBuffer):
         :param chunk_size: rows evaluated per forward pass.
         """
         n = self.size()
-        flat_logits = self.next_logits[:n].reshape(n * self.n_envs, self.n_actions)
+        flat_logits = self.next_logits[:n].view(n * self.n_envs, self.n_actions)  # a view: updated in place
         next_obs = self.stored_next_observations().reshape(n * self.n_envs, *self.obs_shape)
         for start in range(0, n * self.n_envs, chunk_size):
             rows = slice(start, start + chunk_size)
             obs = self.to_torch(self._normalize_obs(next_obs[rows], env))
-            xi = self.to_torch(flat_logits[rows])
             q_old = q_evicted(obs) if update.evicts and q_evicted is not None else None
-            flat_logits[rows] = apply_to_logits(xi, update, q_new(obs), q_old).cpu().numpy()
-        self.next_logits[:n] = flat_logits.reshape(n, self.n_envs, self.n_actions)
+            flat_logits[rows] = apply_to_logits(flat_logits[rows], update, q_new(obs), q_old)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
         # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
@@ -122,6 +122,6 @@ class LogitsReplayBuffer(ReplayBuffer):
             # Only dones that are terminations, not time-limit truncations
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
-            self.next_logits[batch_inds, env_indices],
         )
-        return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        next_logits = self.next_logits[th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)]
+        return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)), next_logits=next_logits)

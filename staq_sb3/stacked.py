@@ -8,6 +8,7 @@ slot in place and, once full, overwrites the oldest.
 from __future__ import annotations
 
 import torch as th
+import torch.nn.functional as F
 from torch import nn
 
 from staq_sb3.epmd import PolicyUpdate
@@ -21,9 +22,9 @@ def linear_layers(q_net: nn.Module) -> list[nn.Linear]:
 class StackedQNet(nn.Module):
     """A ring buffer of up to ``capacity`` MLP Q-networks with scalar weights.
 
-    Layer ``i`` of every slot lives in ``weight_i`` of shape ``(capacity, in_i, out_i)`` (the transpose
-    of ``nn.Linear.weight``, so a batched product reads each slot's matrix contiguously) and
-    ``bias_i`` of shape ``(capacity, 1, out_i)``. The slot weights ``w_j``, the write position and the
+    Layer ``i`` of every slot lives in ``weight_i`` of shape ``(capacity, out_i, in_i)`` (the layout of
+    ``nn.Linear.weight``: each slot's matrix is contiguous, the first layer of all slots is one
+    ``(capacity * out_0, in_0)`` matrix) and ``bias_i`` of shape ``(capacity, out_i)``. The slot weights ``w_j``, the write position and the
     count are buffers too: ``state_dict()`` holds the whole stack and ``.to(device)`` moves it.
 
     :param n_inputs: size of the (flattened) input.
@@ -52,8 +53,8 @@ class StackedQNet(nn.Module):
         sizes = [n_inputs, *self.net_arch, n_actions]
         self.n_layers = len(sizes) - 1
         for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-            self.register_buffer(f"weight_{i}", th.zeros(capacity, n_in, n_out))
-            self.register_buffer(f"bias_{i}", th.zeros(capacity, 1, n_out))
+            self.register_buffer(f"weight_{i}", th.zeros(capacity, n_out, n_in))
+            self.register_buffer(f"bias_{i}", th.zeros(capacity, n_out))
         self.register_buffer("slot_weights", th.zeros(capacity))
         self.register_buffer("pos", th.zeros((), dtype=th.long))  # next slot to write
         self.register_buffer("count", th.zeros((), dtype=th.long))  # networks stored
@@ -109,10 +110,10 @@ class StackedQNet(nn.Module):
         slot = self._pos
         for i, lin in enumerate(layers):
             w, b = self.layer(i)
-            if lin.weight.shape != w.shape[1:][::-1]:
-                raise ValueError(f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[1:][::-1])}")
-            w[slot].copy_(lin.weight.t())
-            b[slot, 0].copy_(lin.bias)
+            if lin.weight.shape != w.shape[1:]:
+                raise ValueError(f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[1:])}")
+            w[slot].copy_(lin.weight)
+            b[slot].copy_(lin.bias)
         self.slot_weights[slot] = weight
         self._pos = (slot + 1) % self.capacity
         self._count = min(self._count + 1, self.capacity)
@@ -132,17 +133,25 @@ class StackedQNet(nn.Module):
         return self.push(q_net, update.new_weight)
 
     # -- evaluation ------------------------------------------------------------------------
-    def _hidden(self, x: th.Tensor, slots: slice | int) -> th.Tensor:
-        """Run the selected slots on ``x`` ``(batch, n_inputs)``; returns ``(n_slots, batch, n_actions)``."""
-        h = x.flatten(1).unsqueeze(0)
-        for i in range(self.n_layers):
+    def _hidden(self, x: th.Tensor, slots: slice) -> th.Tensor:
+        """Run the networks of ``slots`` on ``x`` ``(batch, n_inputs)``; returns ``(n_slots, batch, n_actions)``.
+
+        The first layer sees the same input in every slot: one ``(batch, in) x (in, n_slots * out)``
+        product. Later layers are batched products ``W_j h_j^T`` (for a small batch, one streaming
+        matrix-vector pass over each slot's weights: acting is memory-bandwidth bound).
+        """
+        x = x.flatten(1)
+        w, b = self.layer(0)
+        w, b = w[slots], b[slots]
+        n_slots, n_out, n_in = w.shape
+        h = F.linear(x, w.reshape(n_slots * n_out, n_in)).view(-1, n_slots, n_out).transpose(0, 1)
+        h = (h + b.unsqueeze(1)).contiguous()  # (n_slots, batch, out)
+        for i in range(1, self.n_layers):
+            h = self.activation(h)
             w, b = self.layer(i)
             w, b = w[slots], b[slots]
-            if w.dim() == 2:
-                w, b = w.unsqueeze(0), b.unsqueeze(0)
-            h = th.baddbmm(b, h.expand(w.shape[0], -1, -1), w)
-            if i < self.n_layers - 1:
-                h = self.activation(h)
+            # (n_slots, out, in) x (n_slots, in, batch): h is read through a transposed view
+            h = th.baddbmm(b.unsqueeze(2), w, h.transpose(1, 2)).transpose(1, 2).contiguous()
         return h
 
     def q_values(self, x: th.Tensor) -> th.Tensor:
@@ -154,7 +163,7 @@ class StackedQNet(nn.Module):
 
     def slot_q_values(self, slot: int, x: th.Tensor) -> th.Tensor:
         """Q-values of the network stored in ``slot``, ``(batch, n_actions)``."""
-        return self._hidden(x, slot)[0]
+        return self._hidden(x, slice(slot, slot + 1))[0]
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """Logits ``xi(s) = sum_j w_j Q_j(s)``, shape ``(batch, n_actions)``; zeros for an empty stack."""

@@ -266,15 +266,14 @@ class StaQ(OffPolicyAlgorithm):
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         logits = self._logits_of(new_obs)  # type: ignore[arg-type]
         self._last_logits = logits
-        next_logits = logits.cpu().numpy()
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
         if ended:
             # After a reset, new_obs is the next episode's first observation: use the final one
-            next_logits = next_logits.copy()
+            logits = logits.clone()
             terminal = np.stack([infos[i]["terminal_observation"] for i in ended])
-            next_logits[ended] = self._logits_of(terminal).cpu().numpy()
+            logits[ended] = self._logits_of(terminal)
         assert isinstance(replay_buffer, LogitsReplayBuffer)
-        replay_buffer.store_next_logits(next_logits)
+        replay_buffer.store_next_logits(logits)
 
     def predict(
         self,
@@ -353,7 +352,7 @@ class StaQ(OffPolicyAlgorithm):
         self.q_net.set_training_mode(False)
         evicted_slot = self.actor.oldest_slot if update.evicts else None
         rows = self._diagnostic_rows()
-        logits_before = th.as_tensor(self.replay_buffer.next_logits[rows])
+        logits_before = self.replay_buffer.next_logits[rows].clone()
 
         def q_evicted(obs: th.Tensor) -> th.Tensor:
             assert evicted_slot is not None
@@ -366,7 +365,7 @@ class StaQ(OffPolicyAlgorithm):
         while self._next_policy_update <= self.num_timesteps:
             self._next_policy_update += self.policy_update_interval
 
-        logits_after = th.as_tensor(self.replay_buffer.next_logits[rows])
+        logits_after = self.replay_buffer.next_logits[rows]
         log_p_new = F.log_softmax(logits_after, dim=-1)
         log_p_old = F.log_softmax(logits_before, dim=-1)
         kl = (log_p_new.exp() * (log_p_new - log_p_old)).sum(-1).mean()
@@ -380,10 +379,11 @@ class StaQ(OffPolicyAlgorithm):
         self.logger.record("train/policy_entropy", float(entropy))
         self.logger.record("train/kl", float(kl))
 
-    def _diagnostic_rows(self, n: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    def _diagnostic_rows(self, n: int = 1024) -> tuple[th.Tensor, th.Tensor]:
         """A replay batch (row, env) of stored next states on which the KL and entropy are logged."""
-        size = self.replay_buffer.size()
-        return np.random.randint(0, size, n), np.random.randint(0, self.replay_buffer.n_envs, n)
+        size, n_envs = self.replay_buffer.size(), self.replay_buffer.n_envs
+        rows = np.random.randint(0, size, n), np.random.randint(0, n_envs, n)
+        return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 
     def _setup_learn(
         self,
@@ -417,6 +417,13 @@ class StaQ(OffPolicyAlgorithm):
         )
 
     # -- saving ------------------------------------------------------------------------------
+    def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``; the cached logits move to this model's device."""
+        super().load_replay_buffer(path, truncate_last_traj)
+        if not isinstance(self.replay_buffer, LogitsReplayBuffer):
+            raise ValueError(f"{path} holds a {type(self.replay_buffer).__name__}, not a StaQ LogitsReplayBuffer")
+        self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "actor", "q_net", "q_net_targets", "_last_logits", "_ent_schedule"]
 

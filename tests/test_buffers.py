@@ -35,7 +35,7 @@ def test_cache_equals_direct_forward_pass_after_many_evicting_updates(n_envs):
     model.learn(1500)
     assert model._n_policy_updates >= 10 and len(model.actor) == 3  # many evictions happened
     assert model.replay_buffer.full  # rows written before and after the ring wrapped
-    cached = model.replay_buffer.next_logits[: model.replay_buffer.size()]
+    cached = model.replay_buffer.next_logits[: model.replay_buffer.size()].numpy()
     direct = direct_logits(model)
     assert np.abs(direct).max() > 1.0  # not trivially zero
     np.testing.assert_allclose(cached, direct, rtol=1e-4, atol=1e-4)
@@ -49,7 +49,7 @@ def test_truncated_episode_stores_final_observation_logits():
     truncated = np.flatnonzero(buffer.timeouts[: buffer.size(), 0])
     assert len(truncated) > 0
     np.testing.assert_allclose(
-        buffer.next_logits[truncated], direct_logits(model)[truncated], rtol=1e-4, atol=1e-4
+        buffer.next_logits[truncated].numpy(), direct_logits(model)[truncated], rtol=1e-4, atol=1e-4
     )
 
 

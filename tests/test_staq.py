@@ -143,7 +143,7 @@ def test_save_load_gives_same_predictions_and_same_continued_training(tmp_path):
     loaded.load_replay_buffer(tmp_path / "buffer")
     assert_same_params(params(model), params(loaded))
     assert len(loaded.actor) == len(model.actor) and loaded.actor.slot_order() == model.actor.slot_order()
-    np.testing.assert_array_equal(loaded.replay_buffer.next_logits, model.replay_buffer.next_logits)
+    assert th.equal(loaded.replay_buffer.next_logits, model.replay_buffer.next_logits)
     obs = np.random.default_rng(0).normal(size=(20, 4)).astype(np.float32)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     for m in (model, loaded):  # same environment state and random state for both
