@@ -1,6 +1,7 @@
 """StaQ for Stable-Baselines3: finite-memory entropy-regularised policy mirror descent."""
 
 from staq_sb3.envs import register_envs
+from staq_sb3.mdqn import MDQN
 from staq_sb3.policies import MlpPolicy, StaQPolicy
 from staq_sb3.stacked import StackedQNet
 from staq_sb3.staq import StaQ
@@ -10,4 +11,4 @@ __version__ = "0.1.0"
 # The paper's environment ids (discretised MuJoCo, MinAtar with the 5000-step cap); cheap and idempotent
 register_envs()
 
-__all__ = ["MlpPolicy", "StaQ", "StaQPolicy", "StackedQNet", "__version__", "register_envs"]
+__all__ = ["MDQN", "MlpPolicy", "StaQ", "StaQPolicy", "StackedQNet", "__version__", "register_envs"]

@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from staq_sb3.epmd import PolicyUpdate, apply_to_logits
 
 QFunction = Callable[[th.Tensor], th.Tensor]
+LazyLogits = Callable[[], th.Tensor]
 
 
 class LogitsReplayBufferSamples(NamedTuple):
@@ -36,13 +37,13 @@ class LogitsReplayBuffer(ReplayBuffer):
     update :meth:`refresh_logits` applies the same EPMD step to all rows, exactly, with two network
     evaluations per row whatever the memory size. The logits live on the buffer's device (a torch
     tensor, unlike SB3's numpy arrays), so that on a GPU neither acting nor refreshing copies them to
-    the host.
+    the host. A row's logits may be given lazily (:meth:`store_next_logits` with a callable, e.g. the
+    result of a forward pass running concurrently with a gradient step): the buffer waits for them
+    only when that row is read.
 
     With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
     row are those of the observation normalised with the statistics of the moment it was computed.
     """
-
-    next_logits: th.Tensor
 
     def __init__(
         self,
@@ -66,14 +67,42 @@ class LogitsReplayBuffer(ReplayBuffer):
             handle_timeout_termination=handle_timeout_termination,
         )
         self.n_actions = int(action_space.n)
-        self.next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
+        self._next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
+        self._pending: tuple[int, LazyLogits] | None = None  # (row, logits not computed yet)
+
+    @property
+    def next_logits(self) -> th.Tensor:
+        """``(buffer_size, n_envs, n_actions)``: ``xi(s')`` of every stored next state (current policy)."""
+        self.resolve_pending()
+        return self._next_logits
+
+    @next_logits.setter
+    def next_logits(self, value: th.Tensor) -> None:
+        self._pending = None
+        self._next_logits = value
+
+    def resolve_pending(self) -> None:
+        """Write the lazily given logits of the last row, waiting for them if needed."""
+        if self._pending is not None:
+            row, lazy = self._pending
+            self._pending = None
+            self._next_logits[row] = lazy()
+
+    def __getstate__(self) -> dict[str, Any]:
+        self.resolve_pending()
+        return self.__dict__.copy()
 
     def size(self) -> int:
         return self.buffer_size if self.full else self.pos
 
-    def store_next_logits(self, next_logits: th.Tensor | np.ndarray) -> None:
-        """Set the logits of the transition added last: ``(n_envs, n_actions)``."""
-        self.next_logits[(self.pos - 1) % self.buffer_size] = th.as_tensor(next_logits, device=self.device)
+    def store_next_logits(self, next_logits: th.Tensor | np.ndarray | LazyLogits) -> None:
+        """Set the logits of the transition added last, ``(n_envs, n_actions)``, or a callable returning them."""
+        self.resolve_pending()
+        row = (self.pos - 1) % self.buffer_size
+        if callable(next_logits):
+            self._pending = (row, next_logits)
+        else:
+            self._next_logits[row] = th.as_tensor(next_logits, device=self.device)
 
     def stored_next_observations(self) -> np.ndarray:
         """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
@@ -110,6 +139,8 @@ class LogitsReplayBuffer(ReplayBuffer):
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
         # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
+        if self._pending is not None and np.any(batch_inds == self._pending[0]):
+            self.resolve_pending()  # the newest row was drawn: wait for its logits
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         if self.optimize_memory_usage:
             next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
@@ -123,5 +154,5 @@ class LogitsReplayBuffer(ReplayBuffer):
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
-        next_logits = self.next_logits[th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)]
+        next_logits = self._next_logits[th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)]
         return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)), next_logits=next_logits)

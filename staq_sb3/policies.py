@@ -22,7 +22,9 @@ class StaQPolicy(BasePolicy):
       ``pi(a|s) = softmax(xi(s))_a`` with ``xi = actor(features(s))``.
     - ``q_net``: the online critic (SB3's DQN ``QNetwork``), last layer zero-initialised so the
       first critic outputs exactly 0.
-    - ``q_net_targets``: two target networks, hard-updated (the two most recent snapshots).
+    - ``q_net_targets``: the two target networks, hard-updated: a ``StackedQNet`` of capacity 2 whose
+      ring holds the two most recent snapshots of ``q_net`` (a push is "the older takes the newer's
+      weights, the newer takes the online ones"), evaluated together in one batched pass.
 
     Observations go through SB3's preprocessing and a parameter-free features extractor
     (``FlattenExtractor``: any Box observation, e.g. MinAtar's 10x10xC, is flattened); the stack sees
@@ -97,10 +99,15 @@ class StaQPolicy(BasePolicy):
         last = linear_layers(self.q_net)[-1]
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
-        self.q_net_targets = nn.ModuleList([self._make_q_net(), self._make_q_net()])
-        for target in self.q_net_targets:
-            target.load_state_dict(self.q_net.state_dict())
-            target.set_training_mode(False)
+        self.q_net_targets = StackedQNet(
+            n_inputs=self.q_net.features_dim,
+            n_actions=self.n_actions,
+            net_arch=self.net_arch,
+            capacity=2,
+            activation_fn=self.activation_fn,
+        )
+        for _ in range(2):
+            self.q_net_targets.push(self.q_net)
         self.actor = StackedQNet(
             n_inputs=self.q_net.features_dim,
             n_actions=self.n_actions,
@@ -126,7 +133,7 @@ class StaQPolicy(BasePolicy):
         xi = self.logits(observation)
         if deterministic:
             return xi.argmax(dim=1)
-        return th.distributions.Categorical(logits=xi).sample()
+        return th.multinomial(th.softmax(xi, dim=1), 1)[:, 0]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

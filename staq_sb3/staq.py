@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 import zipfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -16,7 +18,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import LinearSchedule, polyak_update
+from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import LogitsReplayBuffer
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
@@ -66,6 +68,9 @@ class StaQ(OffPolicyAlgorithm):
     :param target_estimate: ``"sample"`` (one ``a' ~ pi``, as the paper) or ``"expected"`` (exact
         expectation over actions) for the soft value of the next state.
     :param max_grad_norm: gradient-norm clipping of the critic (``None``: no clipping, as the paper).
+    :param overlap_acting: compute the stack's logits of each new observation on a worker thread while
+        the critic takes its gradient step (the results are identical; a replay row whose logits are
+        not ready is waited for). ``None``: on when the device is the CPU and there are >= 2 cores.
     :param replay_buffer_class: a subclass of :class:`~staq_sb3.buffers.LogitsReplayBuffer` (default).
     :param replay_buffer_kwargs: keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
@@ -108,6 +113,7 @@ class StaQ(OffPolicyAlgorithm):
         weight_correction: bool = True,
         target_estimate: str = "sample",
         max_grad_norm: float | None = None,
+        overlap_acting: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
@@ -175,11 +181,14 @@ class StaQ(OffPolicyAlgorithm):
         self.weight_correction = weight_correction
         self.target_estimate = target_estimate
         self.max_grad_norm = max_grad_norm
+        self.overlap_acting = overlap_acting
         # Iteration bookkeeping (saved with the model)
         self._n_policy_updates = 0
         self._next_policy_update = policy_update_interval
-        # Logits of self._last_obs under the current policy; recomputed when None (not saved)
-        self._last_logits: th.Tensor | None = None
+        # Logits of self._last_obs under the current policy, possibly still being computed by the
+        # worker thread; recomputed when None (not saved)
+        self._last_logits: th.Tensor | Future | None = None
+        self._executor: ThreadPoolExecutor | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -229,7 +238,7 @@ class StaQ(OffPolicyAlgorithm):
         if self.behavior == "epsilon_greedy":
             actions = xi.argmax(dim=1)
         else:
-            actions = th.distributions.Categorical(logits=xi).sample()
+            actions = th.multinomial(F.softmax(xi, dim=1), 1)[:, 0]
         actions_np = actions.cpu().numpy()
         explore = np.random.rand(len(actions_np)) < self.epsilon
         if explore.any():
@@ -241,17 +250,41 @@ class StaQ(OffPolicyAlgorithm):
         obs_tensor, _ = self.policy.obs_to_tensor(obs)
         return self.policy.logits(obs_tensor)
 
+    def _acting_logits(self) -> th.Tensor:
+        """``xi`` of ``self._last_obs``, ``(n_envs, n_actions)``: computed already, being computed, or now."""
+        if isinstance(self._last_logits, Future):
+            self._last_logits = self._last_logits.result()[0]
+        if self._last_logits is None:
+            assert self._last_obs is not None, "self._last_obs was not set"
+            self._last_logits = self._logits_of(self._last_obs)  # type: ignore[arg-type]
+        return self._last_logits
+
     def _sample_action(
         self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
         if self.num_timesteps < learning_starts:
             actions = np.array([self.action_space.sample() for _ in range(n_envs)])
         else:
-            if self._last_logits is None:
-                assert self._last_obs is not None, "self._last_obs was not set"
-                self._last_logits = self._logits_of(self._last_obs)  # type: ignore[arg-type]
-            actions = self._behavior_actions(self._last_logits)
+            actions = self._behavior_actions(self._acting_logits())
         return actions, actions
+
+    def _next_state_logits(self, new_obs: np.ndarray, terminal: np.ndarray | None, ended: list[int]) -> tuple[th.Tensor, th.Tensor]:
+        """(``xi`` of ``new_obs``, to act on next; ``xi`` of the transitions' next states, to store).
+
+        They differ only for the envs in ``ended``: after a reset, ``new_obs`` is the next episode's
+        first observation, and the stored next state is the final observation ``terminal``.
+        """
+        logits = self._logits_of(new_obs)
+        if not ended:
+            return logits, logits
+        stored = logits.clone()
+        stored[ended] = self._logits_of(terminal)  # type: ignore[arg-type]
+        return logits, stored
+
+    def _use_overlap(self) -> bool:
+        if self.overlap_acting is None:
+            return self.device.type == "cpu" and (os.cpu_count() or 1) >= 2
+        return self.overlap_acting
 
     def _store_transition(
         self,
@@ -263,17 +296,20 @@ class StaQ(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        # xi of the next states: the logits of new_obs serve both the buffer and the next action
-        logits = self._logits_of(new_obs)  # type: ignore[arg-type]
-        self._last_logits = logits
-        ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
-        if ended:
-            # After a reset, new_obs is the next episode's first observation: use the final one
-            logits = logits.clone()
-            terminal = np.stack([infos[i]["terminal_observation"] for i in ended])
-            logits[ended] = self._logits_of(terminal)
         assert isinstance(replay_buffer, LogitsReplayBuffer)
-        replay_buffer.store_next_logits(logits)
+        # xi of the next states: the logits of new_obs serve both the buffer and the next action
+        ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
+        terminal = np.stack([infos[i]["terminal_observation"] for i in ended]) if ended else None
+        if self._use_overlap():
+            # Runs while the critic trains; the next action and any read of this row wait for it
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="staq-acting")
+            future = self._executor.submit(self._next_state_logits, np.array(new_obs), terminal, ended)
+            self._last_logits = future
+            replay_buffer.store_next_logits(lambda: future.result()[1])
+        else:
+            self._last_logits, stored = self._next_state_logits(new_obs, terminal, ended)  # type: ignore[arg-type]
+            replay_buffer.store_next_logits(stored)
 
     def predict(
         self,
@@ -320,27 +356,30 @@ class StaQ(OffPolicyAlgorithm):
         self, next_obs: th.Tensor, next_logits: th.Tensor, rewards: th.Tensor, dones: th.Tensor, tau: float
     ) -> th.Tensor:
         """``y = c r + gamma (1 - done) V(s')`` with the soft value of ``pi_k`` (SPEC Sec. 5), ``(batch, 1)``."""
-        features = self.policy.features(next_obs)
-        q_targets = th.stack([target.q_net(features) for target in self.q_net_targets])
+        q_targets = self.q_net_targets.q_values(self.policy.features(next_obs))  # (2, batch, n_actions)
         q_next = q_targets.mean(dim=0) if self.target_agg == "mean" else q_targets.min(dim=0).values
         log_pi = F.log_softmax(next_logits, dim=1)
         soft_q = q_next - tau * log_pi  # Q(s', a') - tau log pi(a'|s')
         if self.target_estimate == "sample":
-            next_actions = th.distributions.Categorical(logits=next_logits).sample().unsqueeze(1)
+            next_actions = th.multinomial(log_pi.exp(), 1)
             v_next = soft_q.gather(1, next_actions)  # one sample a' ~ pi_k (the paper)
         else:
             v_next = (log_pi.exp() * soft_q).sum(dim=1, keepdim=True)  # exact expectation
         return self.reward_scale * rewards + self.gamma * (1.0 - dones) * v_next
 
     def _update_targets(self) -> None:
-        """Hard update of the twin targets: the older takes the newer, the newer takes the online critic."""
-        older, newer = self.q_net_targets
-        polyak_update(newer.parameters(), older.parameters(), 1.0)
-        polyak_update(self.q_net.parameters(), newer.parameters(), 1.0)
+        """Hard update of the twin targets: the older takes the newer, the newer takes the online critic.
+
+        The targets are a ring of two: pushing the online critic overwrites the older snapshot.
+        """
+        self.q_net_targets.push(self.q_net)
 
     @th.no_grad()
     def _policy_update(self) -> None:
         """End of iteration k: push the critic on the stack and update every cached logit (SPEC Sec. 2, 7)."""
+        if isinstance(self._last_logits, Future):
+            self._last_logits.result()  # the worker thread must not read the stack while it changes
+        self.replay_buffer.resolve_pending()
         tau = self.ent_weight
         update = policy_update(
             self.actor.weights,
@@ -425,7 +464,8 @@ class StaQ(OffPolicyAlgorithm):
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "q_net", "q_net_targets", "_last_logits", "_ent_schedule"]
+        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -437,6 +477,7 @@ class StaQ(OffPolicyAlgorithm):
             _check_staq_save_file(path)
         model = super().load(path, env=env, **kwargs)
         model._last_logits = None
+        model._executor = None
         return model
 
 

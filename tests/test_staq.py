@@ -64,9 +64,9 @@ def test_entropy_schedule_is_linear_in_env_steps():
 def test_expected_target_equals_hand_computation(agg):
     model = StaQ("MlpPolicy", "CartPole-v1", target_agg=agg, target_estimate="expected", gamma=0.9, reward_scale=2.0, **{k: v for k, v in FAST.items()})
     th.manual_seed(0)
-    for target in model.q_net_targets:  # two different targets
-        for p in target.parameters():
-            p.data.normal_()
+    for name, t in model.q_net_targets.named_buffers():  # two different targets
+        if name.startswith(("weight", "bias")):
+            t.normal_()
     next_obs = th.randn(3, 4)
     xi = th.randn(3, 2)
     rewards = th.tensor([[1.0], [0.0], [-1.0]])
@@ -74,7 +74,7 @@ def test_expected_target_equals_hand_computation(agg):
     tau = 0.3
     with th.no_grad():
         y = model._td_target(next_obs, xi, rewards, dones, tau)
-        q1, q2 = (t(next_obs) for t in model.q_net_targets)
+        q1, q2 = model.q_net_targets.q_values(next_obs)
     for i in range(3):
         pi = np.exp(xi[i].numpy()) / np.exp(xi[i].numpy()).sum()
         q = [(float(q1[i, a]) + float(q2[i, a])) / 2 if agg == "mean" else min(float(q1[i, a]), float(q2[i, a])) for a in range(2)]
@@ -85,8 +85,9 @@ def test_expected_target_equals_hand_computation(agg):
 
 def test_sampled_target_is_unbiased_for_the_expected_one():
     model = StaQ("MlpPolicy", "CartPole-v1", **FAST)
-    for p in model.q_net_targets.parameters():
-        p.data.normal_()
+    for name, t in model.q_net_targets.named_buffers():
+        if name.startswith(("weight", "bias")):
+            t.normal_()
     next_obs = th.randn(1, 4).repeat(20000, 1)
     xi = th.tensor([[0.3, -0.2]]).repeat(20000, 1)
     zeros = th.zeros(20000, 1)
@@ -100,15 +101,30 @@ def test_sampled_target_is_unbiased_for_the_expected_one():
 
 def test_twin_targets_are_the_two_latest_snapshots():
     model = StaQ("MlpPolicy", "CartPole-v1", **FAST)
+    x = th.randn(5, 4)
     snapshots = []
-    for _ in range(2):
+    for _ in range(3):
         for p in model.q_net.parameters():
             p.data.normal_()
-        snapshots.append({k: v.clone() for k, v in model.q_net.state_dict().items()})
+        with th.no_grad():
+            snapshots.append(model.q_net(x))
         model._update_targets()
-    older, newer = model.q_net_targets
-    for key, value in older.state_dict().items():
-        assert th.equal(value, snapshots[0][key]) and th.equal(newer.state_dict()[key], snapshots[1][key])
+    with th.no_grad():
+        older, newer = model.q_net_targets.q_values(x)
+    assert th.allclose(older, snapshots[1], atol=1e-5) and th.allclose(newer, snapshots[2], atol=1e-5)
+
+
+def test_targets_are_updated_every_target_update_interval_gradient_steps():
+    model = StaQ("MlpPolicy", "CartPole-v1", seed=0, **FAST)
+    model.learn(FAST["learning_starts"] + 3 * FAST["target_update_interval"] + 5)
+    # the newer target equals the online critic as of the last multiple of target_update_interval
+    x = th.randn(4, 4)
+    with th.no_grad():
+        newer = model.q_net_targets.q_values(x)[1]
+        assert not th.allclose(newer, model.q_net(x))  # the critic moved since
+        model._update_targets()
+        assert th.allclose(model.q_net_targets.q_values(x)[1], model.q_net(x))
+    assert model._n_updates // FAST["target_update_interval"] == 3
 
 
 def test_learning_pushes_one_network_per_iteration_and_logs(tmp_path):
@@ -255,3 +271,9 @@ def test_short_cartpole_run_beats_the_uniform_policy():
     model.learn(25_000)
     mean, _ = evaluate_policy(model, make_vec_env("CartPole-v1", n_envs=1, seed=1), n_eval_episodes=10)
     assert mean > 150  # the uniform policy averages about 22
+
+
+def test_overlapped_acting_gives_the_same_run():
+    runs = [StaQ("MlpPolicy", "CartPole-v1", seed=5, overlap_acting=overlap, **FAST).learn(500) for overlap in (False, True)]
+    assert_same_params(params(runs[0]), params(runs[1]))
+    assert th.equal(runs[0].replay_buffer.next_logits, runs[1].replay_buffer.next_logits)

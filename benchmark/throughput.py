@@ -1,0 +1,388 @@
+"""Performance targets of StaQ (issue 5), each printed as a ratio of two things timed in one run.
+
+    python -m benchmark.throughput [--threads 1] [--device auto|cpu|cuda] [--quick] [--out FILE]
+
+Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless stated:
+
+1. acting forward (batch 1 and 8, full stack) / memory-bandwidth floor, where the floor is the
+   stack's weight bytes read by ``tensor.sum()`` on a buffer of the same size, timed in this run;
+2. policy update + logits-cache refresh of a full 50K buffer: M = 300 / M = 1;
+3. steady-state ``learn()`` throughput, full stack, paper settings, one gradient step of batch 256 per
+   environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network, n_envs = 1 and 8;
+4. resident memory of StaQ M = 300 and DQN (fresh subprocesses), stack bytes / raw weight bytes;
+5. on CUDA only: deterministic acting steps/s on DiscreteHopper-v4 (paper DQN: 1460, StaQ: 640),
+   training M = 300 / M = 1, and device-to-host synchronisations per training step.
+
+Timings are medians of repeats interleaved between the compared programs, so that a noisy machine
+slows both. Nothing here is a unit test: read the ratios, not the seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
+
+import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
+from staq_sb3 import StaQ
+from staq_sb3.stacked import StackedQNet
+
+ENV_ID = "DiscreteHopper-v4"
+NET_ARCH = [256, 256]
+OBS_DIM, N_ACTIONS = 11, 7
+
+
+@dataclass
+class Result:
+    """One target: ``measured`` compared with ``goal`` in direction ``sense`` ("<=" or ">=")."""
+
+    name: str
+    measured: float
+    goal: float | None
+    sense: str
+    detail: str
+
+    @property
+    def met(self) -> bool | None:
+        if self.goal is None:
+            return None
+        return self.measured <= self.goal if self.sense == "<=" else self.measured >= self.goal
+
+
+def median_time(fn: Callable[[], Any], repeats: int, sync: Callable[[], None] = lambda: None) -> float:
+    """Median wall time of ``fn`` (seconds) over ``repeats`` calls after two warm-up calls."""
+    fn()
+    fn()
+    sync()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def interleaved(fns: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
+    """Run each measurement ``rounds`` times in turn; the median per name."""
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            samples[name].append(fn())
+    return {name: statistics.median(values) for name, values in samples.items()}
+
+
+def device_sync(device: th.device) -> Callable[[], None]:
+    return th.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+
+def full_stack(memory_size: int, device: th.device) -> StackedQNet:
+    """A stack of ``memory_size`` random Hopper-sized networks (what training fills it with)."""
+    stack = StackedQNet(OBS_DIM, N_ACTIONS, NET_ARCH, memory_size).to(device)
+    net = th.nn.Sequential(
+        th.nn.Linear(OBS_DIM, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, N_ACTIONS)
+    ).to(device)
+    for _ in range(memory_size):
+        stack.push(net, 1.0 / memory_size)
+    return stack
+
+
+# -- 1. acting forward vs the bandwidth floor ------------------------------------------------
+def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
+    stack = full_stack(300, device)
+    n_bytes = sum(t.numel() * t.element_size() for name, t in stack.named_buffers() if name.startswith("weight"))
+    buffer = th.randn(n_bytes // 4, device=device)
+    sync = device_sync(device)
+    results = []
+    with th.no_grad():
+        for batch in (1, 8):
+            x = th.randn(batch, OBS_DIM, device=device)
+            times = interleaved(
+                {
+                    "forward": lambda: median_time(lambda: stack(x), repeats, sync),
+                    "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
+                },
+                rounds=3,
+            )
+            ratio = times["forward"] / times["read"]
+            results.append(
+                Result(
+                    f"acting forward, batch {batch}, M=300 / bandwidth floor",
+                    ratio,
+                    1.5,
+                    "<=",
+                    f"forward {times['forward'] * 1e3:.2f} ms, reading {n_bytes / 1e6:.0f} MB {times['read'] * 1e3:.2f} ms "
+                    f"({n_bytes / times['read'] / 1e9:.1f} GB/s)",
+                )
+            )
+    return results
+
+
+# -- 2. policy update + cache refresh -------------------------------------------------------
+def staq_model(memory_size: int, device: th.device, n_envs: int = 1, **kwargs: Any) -> StaQ:
+    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=0)
+    params = dict(
+        memory_size=memory_size,
+        policy_update_interval=5000,
+        learning_starts=1000,
+        batch_size=256,
+        buffer_size=50_000,
+        train_freq=1,
+        gradient_steps=-1 if n_envs > 1 else 1,
+        policy_kwargs=dict(net_arch=NET_ARCH),
+        device=device,
+        seed=0,
+    )
+    params.update(kwargs)
+    model = StaQ("MlpPolicy", env, **params)
+    model.set_logger(Logger(None, []))
+    for _ in range(memory_size):  # a full stack, as after memory_size iterations
+        model.actor.push(model.q_net, 1.0 / memory_size)
+    return model
+
+
+def fill_buffer(model: StaQ | DQN, n: int) -> None:
+    """Fill a replay buffer with ``n`` random transitions (the refresh cost depends only on the count)."""
+    buffer = model.replay_buffer
+    rng = np.random.default_rng(0)
+    rows = n // buffer.n_envs
+    buffer.observations[:rows] = rng.normal(size=buffer.observations[:rows].shape)
+    buffer.next_observations[:rows] = rng.normal(size=buffer.next_observations[:rows].shape)
+    buffer.actions[:rows] = rng.integers(0, N_ACTIONS, size=buffer.actions[:rows].shape)
+    buffer.pos, buffer.full = rows % buffer.buffer_size, rows >= buffer.buffer_size
+
+
+def policy_update_cost(device: th.device, repeats: int) -> list[Result]:
+    models = {m: staq_model(m, device) for m in (1, 300)}
+    for model in models.values():
+        fill_buffer(model, 50_000)
+        model.num_timesteps = 50_000
+    sync = device_sync(device)
+    times = interleaved(
+        {f"M={m}": (lambda model=model: median_time(model._policy_update, repeats, sync)) for m, model in models.items()},
+        rounds=2,
+    )
+    ratio = times["M=300"] / times["M=1"]
+    return [
+        Result(
+            "policy update + refresh of 50K logits: M=300 / M=1",
+            ratio,
+            1.2,
+            "<=",
+            f"M=300 {times['M=300'] * 1e3:.0f} ms, M=1 {times['M=1'] * 1e3:.0f} ms",
+        )
+    ]
+
+
+# -- 3. end-to-end learn() throughput -------------------------------------------------------
+def dqn_model(device: th.device, n_envs: int = 1) -> DQN:
+    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=0)
+    return DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=1e-4,
+        buffer_size=50_000,
+        learning_starts=1000,
+        batch_size=256,
+        train_freq=1,
+        gradient_steps=-1 if n_envs > 1 else 1,
+        target_update_interval=200,
+        policy_kwargs=dict(net_arch=NET_ARCH),
+        device=device,
+        seed=0,
+    )
+
+
+def learn_rate(model: StaQ | DQN, steps: int) -> float:
+    """Environment steps per second of ``model.learn(steps)`` continuing a warm model."""
+    sync = device_sync(model.device)
+    sync()
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    sync()
+    return steps / (time.perf_counter() - start)
+
+
+def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]:
+    results = []
+    for n_envs in (1, 8):
+        models: dict[str, StaQ | DQN] = {
+            "StaQ M=300": staq_model(300, device, n_envs),
+            "StaQ M=1": staq_model(1, device, n_envs),
+            "DQN": dqn_model(device, n_envs),
+        }
+        for model in models.values():
+            model.learn(1500)  # past learning_starts: every step now trains
+        rates = interleaved({name: (lambda m=m: learn_rate(m, steps)) for name, m in models.items()}, rounds)
+        goal = 0.5 if n_envs == 1 else 0.8
+        for name in ("StaQ M=300", "StaQ M=1"):
+            results.append(
+                Result(
+                    f"learn() steps/s, n_envs={n_envs}: {name} / DQN",
+                    rates[name] / rates["DQN"],
+                    goal if name == "StaQ M=300" else None,
+                    ">=",
+                    f"{name} {rates[name]:.0f} steps/s, DQN {rates['DQN']:.0f} steps/s",
+                )
+            )
+    return results
+
+
+# -- 4. memory --------------------------------------------------------------------------------
+_RSS_SCRIPT = """
+import json, sys, torch as th
+th.set_num_threads(1)
+sys.path.insert(0, {root!r})
+from benchmark.throughput import staq_model, dqn_model, fill_buffer
+model = staq_model(300, th.device("cpu")) if {algo!r} == "staq" else dqn_model(th.device("cpu"))
+fill_buffer(model, 50_000)
+with open("/proc/self/status") as f:
+    rss = next(int(line.split()[1]) for line in f if line.startswith("VmRSS"))
+print(json.dumps({{"rss_mb": rss / 1024}}))
+"""
+
+
+def memory(root: str) -> list[Result]:
+    rss = {}
+    for algo in ("staq", "dqn"):
+        out = subprocess.run(
+            [sys.executable, "-c", _RSS_SCRIPT.format(root=root, algo=algo)], capture_output=True, text=True, check=True
+        )
+        rss[algo] = json.loads(out.stdout.strip().splitlines()[-1])["rss_mb"]
+    stack = full_stack(300, th.device("cpu"))
+    stored = sum(t.numel() * t.element_size() for t in stack.buffers())
+    raw = 300 * 4 * sum(p.numel() for p in th.nn.Linear(OBS_DIM, 256).parameters())
+    raw += 300 * 4 * sum(p.numel() for p in th.nn.Linear(256, 256).parameters())
+    raw += 300 * 4 * sum(p.numel() for p in th.nn.Linear(256, N_ACTIONS).parameters())
+    return [
+        Result("stack bytes / raw weight bytes, M=300", stored / raw, 1.1, "<=", f"{stored / 1e6:.1f} MB for {raw / 1e6:.1f} MB of weights"),
+        Result(
+            "resident memory: StaQ M=300 / DQN (50K buffer)",
+            rss["staq"] / rss["dqn"],
+            None,
+            "<=",
+            f"StaQ {rss['staq']:.0f} MB, DQN {rss['dqn']:.0f} MB",
+        ),
+    ]
+
+
+# -- 5. GPU ------------------------------------------------------------------------------------
+def gpu_acting(device: th.device, steps: int) -> list[Result]:
+    model = staq_model(300, device)
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=0)
+
+    def run() -> float:
+        nonlocal obs
+        start = time.perf_counter()
+        for _ in range(steps):
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                obs, _ = env.reset()
+        return steps / (time.perf_counter() - start)
+
+    run()
+    rate = statistics.median(run() for _ in range(3))
+    return [Result("deterministic acting steps/s, M=300, DiscreteHopper-v4", rate, 1460.0, ">=", "paper: StaQ 640, DQN 1460 (V100)")]
+
+
+def gpu_training(device: th.device, steps: int) -> list[Result]:
+    models = {m: staq_model(m, device) for m in (300, 1)}
+    for model in models.values():
+        model.learn(1500)
+    rates = interleaved({m: (lambda model=model: learn_rate(model, steps)) for m, model in models.items()}, rounds=2)
+    # device-to-host synchronisations per training step (CUDA's sync debug mode warns on each)
+    model = models[300]
+    th.cuda.set_sync_debug_mode("warn")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(100, reset_num_timesteps=False)
+    th.cuda.set_sync_debug_mode(0)
+    syncs = sum("synchroniz" in str(w.message) for w in caught) / 100
+    return [
+        Result("learn() steps/s on GPU: M=300 / M=1", rates[300] / rates[1], 0.95, ">=", f"M=300 {rates[300]:.0f}, M=1 {rates[1]:.0f} steps/s"),
+        Result("device-to-host syncs per training step", syncs, 1.0, "<=", "the action sent to the environment is one"),
+    ]
+
+
+def report(results: list[Result], header: str) -> str:
+    lines = [header, "", "| target | measured | goal | met | detail |", "|---|---|---|---|---|"]
+    for r in results:
+        goal = "-" if r.goal is None else f"{r.sense} {r.goal:g}"
+        met = {None: "-", True: "yes", False: "**no**"}[r.met]
+        lines.append(f"| {r.name} | {r.measured:.3g} | {goal} | {met} | {r.detail} |")
+    return "\n".join(lines)
+
+
+def machine_description(device: th.device, threads: int) -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    gpu = f", GPU {th.cuda.get_device_name(device)}" if device.type == "cuda" else ""
+    return f"{cpu}, {th.get_num_threads()} torch thread(s) (asked {threads}){gpu}; torch {th.__version__}, device {device}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the issue's figures: 1)")
+    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and steps (a smoke run, noisier)")
+    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn memory gpu")
+    parser.add_argument("--out", default=None, help="also write the markdown table (and a .json beside it) here")
+    args = parser.parse_args(argv)
+
+    th.set_num_threads(args.threads)
+    device = th.device("cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device))
+    repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
+    sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])
+    results: list[Result] = []
+    header = f"StaQ throughput targets on {machine_description(device, args.threads)}"
+    print(header, flush=True)
+    root = str(__import__("pathlib").Path(__file__).resolve().parent.parent)
+    steps_run: list[tuple[str, Callable[[], list[Result]]]] = [
+        ("acting", lambda: acting_vs_bandwidth(device, repeats)),
+        ("update", lambda: policy_update_cost(device, max(3, repeats // 4))),
+        ("learn", lambda: learn_throughput(device, steps, rounds)),
+        ("memory", lambda: memory(root)),
+    ]
+    if device.type == "cuda":
+        steps_run += [("gpu", lambda: gpu_acting(device, 2000) + gpu_training(device, steps))]
+    for name, fn in steps_run:
+        if name not in sections:
+            continue
+        start = time.perf_counter()
+        section = fn()
+        results += section
+        for r in section:
+            print(f"  {r.name}: {r.measured:.3g} (goal {r.sense} {r.goal}) [{r.detail}]", flush=True)
+        print(f"  ({name} took {time.perf_counter() - start:.0f} s)", flush=True)
+    table = report(results, header)
+    print("\n" + table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(table + "\n")
+        with open(args.out.rsplit(".", 1)[0] + ".json", "w") as f:
+            json.dump({"machine": header, "results": [asdict(r) | {"met": r.met} for r in results]}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
