@@ -34,6 +34,9 @@ class StackedQNet(nn.Module):
     :param activation_fn: activation between layers (as in the critic).
     """
 
+    small_batch = 16
+    """Batches up to this size take the matrix-vector kernel (acting); larger ones the nn.Linear one."""
+
     def __init__(
         self,
         n_inputs: int,
@@ -146,12 +149,16 @@ class StackedQNet(nn.Module):
         n_slots, n_out, n_in = w.shape
         h = F.linear(x, w.reshape(n_slots * n_out, n_in)).view(-1, n_slots, n_out).transpose(0, 1)
         h = (h + b.unsqueeze(1)).contiguous()  # (n_slots, batch, out)
+        small_batch = x.shape[0] <= self.small_batch
         for i in range(1, self.n_layers):
             h = self.activation(h)
             w, b = self.layer(i)
             w, b = w[slots], b[slots]
-            # (n_slots, out, in) x (n_slots, in, batch): h is read through a transposed view
-            h = th.baddbmm(b.unsqueeze(2), w, h.transpose(1, 2)).transpose(1, 2).contiguous()
+            if small_batch:
+                # W_j h_j^T: one streaming pass over each slot's weights (h read through a transposed view)
+                h = th.baddbmm(b.unsqueeze(2), w, h.transpose(1, 2)).transpose(1, 2).contiguous()
+            else:
+                h = th.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))  # h_j W_j^T, as nn.Linear
         return h
 
     def q_values(self, x: th.Tensor) -> th.Tensor:
