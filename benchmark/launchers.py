@@ -1,0 +1,541 @@
+"""Running jobs: the marker protocol of one job, and the local / Ray launchers.
+
+**Marker protocol** (:func:`execute_job`). A job is complete only when ``DONE.json`` exists in its
+directory; it is written atomically (temporary file + ``os.replace``) after the zoo process exited 0
+and left an ``evaluations.npz``, and records the command, return code, wall time and host. A process
+that fails (non-zero exit, no evaluations, time-out, interrupt) leaves ``FAILED.json`` instead, with the
+tail of its stderr; a process killed together with the runner leaves neither. Either way the job is
+not complete: the next invocation moves its directory aside to ``RUN_DIR/attempts/...`` and runs it
+again, so a partial directory can never be mistaken for a result.
+
+**Launchers.** :class:`LocalLauncher` runs each job as its own process on this machine, ``n_jobs`` at a
+time. :class:`RayLauncher` runs each job as a Ray task that executes the same command on whichever node
+Ray picks; ``ray`` is imported only there. Both report to a :class:`Monitor` from the main thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tarfile
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from queue import Empty, Queue
+from typing import Any, Literal, Protocol
+
+from benchmark.grid import PROJECT_ROOT, Job, build_command, resolve_conf_file
+
+__all__ = [
+    "DONE",
+    "FAILED",
+    "ExecContext",
+    "LocalLauncher",
+    "Monitor",
+    "Outcome",
+    "RayLauncher",
+    "execute_job",
+    "find_evaluations",
+    "is_complete",
+    "job_dir",
+    "make_launcher",
+    "move_aside",
+]
+
+DONE = "DONE.json"
+FAILED = "FAILED.json"
+JOB_JSON = "job.json"
+STDERR_TAIL_LINES = 40
+
+Status = Literal["done", "failed", "interrupted"]
+
+
+def job_dir(run_dir: Path, job: Job) -> Path:
+    """Directory of ``job`` in ``run_dir``."""
+    return Path(run_dir) / "jobs" / job.relpath
+
+
+def is_complete(run_dir: Path, job: Job) -> bool:
+    """Whether ``job`` has a ``DONE.json`` marker in ``run_dir``."""
+    return (job_dir(run_dir, job) / DONE).is_file()
+
+
+def find_evaluations(directory: Path) -> Path | None:
+    """The ``evaluations.npz`` RL-Zoo's EvalCallback wrote under ``directory/zoo``, or ``None``."""
+    found = sorted((Path(directory) / "zoo").glob("**/evaluations.npz"))
+    return found[-1] if found else None
+
+
+def _utc_now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` so that readers see either nothing or the whole file."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def move_aside(run_dir: Path, job: Job) -> Path | None:
+    """Move an incomplete (partial or failed) job directory to ``RUN_DIR/attempts/<relpath>/<UTC time>``.
+
+    :return: where it went, or ``None`` if there was nothing to move
+    :raises RuntimeError: if the job is complete (a result is never moved)
+    """
+    directory = job_dir(run_dir, job)
+    if not directory.exists():
+        return None
+    if (directory / DONE).is_file():
+        raise RuntimeError(f"refusing to move aside the completed job {directory}")
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+    target = Path(run_dir) / "attempts" / job.relpath / stamp
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(directory), str(target))
+    return target
+
+
+def stderr_tail(path: Path, n_lines: int = STDERR_TAIL_LINES, max_bytes: int = 64_000) -> str:
+    """Last ``n_lines`` lines of a log file (progress-bar carriage returns collapsed)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - max_bytes))
+            text = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+    lines = [line.rsplit("\r", 1)[-1] for line in text.splitlines()]
+    return "\n".join([line for line in lines if line.strip()][-n_lines:])
+
+
+@dataclass
+class ExecContext:
+    """How jobs are executed (shared by every job of an invocation).
+
+    :param entry_point: module run as ``python -m ENTRY`` (see :func:`benchmark.grid.build_command`)
+    :param python: interpreter (``None``: the executing process' own)
+    :param num_threads: torch / OpenMP threads per job
+    :param timeout_s: wall-clock limit per job in seconds (``None``: none)
+    :param project_root: source tree put on the job's ``PYTHONPATH`` (skipped if absent on the node)
+    :param env: extra environment variables of the job processes (applied on the executing node)
+    """
+
+    entry_point: str
+    python: str | None = None
+    num_threads: int = 1
+    timeout_s: float | None = None
+    project_root: str = str(PROJECT_ROOT)
+    env: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class Outcome:
+    """Result of one job execution.
+
+    :param job: the job
+    :param status: ``"done"``, ``"failed"`` or ``"interrupted"``
+    :param wall_time_s: seconds the process ran
+    :param returncode: process exit status (``None`` if it never started)
+    :param message: short reason of a failure
+    :param host: node that ran it
+    """
+
+    job: Job
+    status: Status
+    wall_time_s: float
+    returncode: int | None
+    message: str = ""
+    host: str = field(default_factory=socket.gethostname)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (for Ray)."""
+        data = asdict(self)
+        data["job"] = self.job.identity()
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Outcome:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{**data, "job": Job.from_identity(data["job"])})
+
+
+def _child_env(ctx: ExecContext) -> dict[str, str]:
+    env = {**os.environ, **ctx.env}
+    threads = str(ctx.num_threads)
+    env.update(
+        OMP_NUM_THREADS=threads,
+        MKL_NUM_THREADS=threads,
+        OPENBLAS_NUM_THREADS=threads,
+        MPLBACKEND="Agg",
+        PYTHONUNBUFFERED="1",
+    )
+    if Path(ctx.project_root).is_dir():
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (ctx.project_root, env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+def _kill(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
+    """Terminate the process group of ``proc`` (SIGTERM, then SIGKILL after ``grace_s``)."""
+    if proc.poll() is not None:
+        return
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 30.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def execute_job(
+    job: Job,
+    run_dir: Path,
+    ctx: ExecContext,
+    cancel: threading.Event | None = None,
+) -> Outcome:
+    """Run one job to completion in its directory and write its marker.
+
+    Moves an earlier incomplete attempt aside, writes ``job.json``, runs the zoo command with stdout and
+    stderr in ``stdout.log`` / ``stderr.log`` (cwd: the job directory, so stray files stay there), then
+    writes ``DONE.json`` (exit 0 and an ``evaluations.npz`` exists) or ``FAILED.json``. Both markers repeat
+    ``job.json`` (identity, command, config file and its SHA-256, host, start time) and add the return code,
+    wall time and end time; ``FAILED.json`` adds the reason and the stderr tail.
+
+    :param job: the job
+    :param run_dir: run directory (``--out``)
+    :param ctx: execution settings
+    :param cancel: set it to stop the job (the process group is killed, ``FAILED.json`` says "interrupted")
+    :return: the outcome; a job already complete is not re-run and returns ``"done"`` with its recorded data
+    """
+    directory = job_dir(run_dir, job)
+    done_path = directory / DONE
+    if done_path.is_file():
+        recorded = json.loads(done_path.read_text())
+        return Outcome(job, "done", float(recorded.get("wall_time_s", 0.0)), 0, "already complete")
+    move_aside(run_dir, job)
+    directory.mkdir(parents=True)
+    python = ctx.python or sys.executable
+    conf_file = resolve_conf_file(job.algo, Path(ctx.project_root))
+    command = build_command(job, directory / "zoo", python, ctx.entry_point, conf_file, ctx.num_threads)
+    record: dict[str, Any] = {
+        "job": job.identity(),
+        "command": command,
+        "entry_point": ctx.entry_point,
+        "conf_file": str(conf_file) if conf_file else None,
+        "conf_sha256": hashlib.sha256(conf_file.read_bytes()).hexdigest() if conf_file else None,
+        "host": socket.gethostname(),
+        "started_at": _utc_now(),
+    }
+    _write_json_atomic(directory / JOB_JSON, record)
+
+    start = time.monotonic()
+    status: Status = "failed"
+    message = ""
+    returncode: int | None = None
+    with open(directory / "stdout.log", "wb") as out, open(directory / "stderr.log", "wb") as err:
+        proc = subprocess.Popen(
+            command,
+            cwd=directory,
+            env=_child_env(ctx),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=err,
+            start_new_session=True,  # its own process group: killed as a whole on interrupt / time-out
+        )
+        try:
+            while True:
+                try:
+                    returncode = proc.wait(timeout=0.5)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+                if cancel is not None and cancel.is_set():
+                    _kill(proc)
+                    status, message = "interrupted", "interrupted by the runner"
+                    break
+                if ctx.timeout_s is not None and time.monotonic() - start > ctx.timeout_s:
+                    _kill(proc)
+                    message = f"timed out after {ctx.timeout_s:g} s"
+                    break
+        except BaseException:  # KeyboardInterrupt, Ray cancellation: never leave the process behind
+            _kill(proc)
+            _write_failed(directory, record, proc.returncode, time.monotonic() - start, "interrupted")
+            raise
+    wall = time.monotonic() - start
+    returncode = proc.returncode if returncode is None else returncode
+
+    if not message:
+        if returncode != 0:
+            message = f"exit status {returncode}"
+        elif (evaluations := find_evaluations(directory)) is None:
+            message = "exit status 0 but no evaluations.npz was written"
+        else:
+            status = "done"
+            done = {
+                **record,
+                "returncode": returncode,
+                "wall_time_s": round(wall, 3),
+                "finished_at": _utc_now(),
+                "evaluations": evaluations.relative_to(directory).as_posix(),
+            }
+            _write_json_atomic(done_path, done)
+            return Outcome(job, "done", wall, returncode)
+    _write_failed(directory, record, returncode, wall, message)
+    return Outcome(job, status, wall, returncode, message)
+
+
+def _write_failed(directory: Path, record: dict[str, Any], returncode: int | None, wall: float, message: str) -> None:
+    _write_json_atomic(
+        directory / FAILED,
+        {
+            **record,
+            "returncode": returncode,
+            "wall_time_s": round(wall, 3),
+            "finished_at": _utc_now(),
+            "reason": message,
+            "stderr_tail": stderr_tail(directory / "stderr.log"),
+        },
+    )
+
+
+class Monitor(Protocol):
+    """Receives a launcher's events, always from the main thread."""
+
+    def started(self, job: Job) -> None:
+        """``job`` was launched (local: its process started; Ray: its task was submitted)."""
+
+    def finished(self, outcome: Outcome) -> None:
+        """A launched job ended."""
+
+    def tick(self) -> None:
+        """Called about twice a second while jobs run."""
+
+
+class LocalLauncher:
+    """Run every job as a process on this machine, ``n_jobs`` at a time.
+
+    :param n_jobs: maximum number of concurrent processes
+    """
+
+    def __init__(self, n_jobs: int) -> None:
+        if n_jobs < 1:
+            raise ValueError(f"LocalLauncher: n_jobs must be >= 1, got {n_jobs}")
+        self.n_jobs = n_jobs
+
+    def run(self, jobs: Sequence[Job], run_dir: Path, ctx: ExecContext, monitor: Monitor) -> list[Outcome]:
+        """Execute ``jobs``; on KeyboardInterrupt every running process is killed, then the interrupt re-raised."""
+        events: Queue[tuple[str, Any]] = Queue()
+        cancel = threading.Event()
+
+        def work(job: Job) -> Outcome:
+            if cancel.is_set():
+                return Outcome(job, "interrupted", 0.0, None, "not started")
+            events.put(("started", job))
+            try:
+                outcome = execute_job(job, run_dir, ctx, cancel)
+            except Exception as exc:  # noqa: BLE001 -- a bug or OS error in the runner: record it, don't hang
+                outcome = Outcome(job, "failed", 0.0, None, f"runner error: {exc!r}")
+            events.put(("finished", outcome))
+            return outcome
+
+        outcomes: list[Outcome] = []
+        pool = ThreadPoolExecutor(max_workers=self.n_jobs, thread_name_prefix="benchmark-job")
+        futures: list[Future[Outcome]] = [pool.submit(work, job) for job in jobs]
+        try:
+            while len(outcomes) < len(jobs):
+                try:
+                    kind, payload = events.get(timeout=0.5)
+                except Empty:
+                    monitor.tick()
+                    continue
+                if kind == "started":
+                    monitor.started(payload)
+                else:
+                    outcomes.append(payload)
+                    monitor.finished(payload)
+        except BaseException:
+            cancel.set()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+        for future in futures:
+            future.result()
+        return outcomes
+
+
+# ------------------------------------------------------------------------------------------------ Ray launcher
+RAY_TOKEN = ".ray-token"
+Transfer = Literal["auto", "shared", "copy"]
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(
+            "the Ray launcher needs ray: pip install 'staq_sb3[ray]' (or pip install 'ray[default]')"
+        ) from exc
+    return ray
+
+
+def _tar_dir(directory: Path) -> bytes:
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
+        tar.add(directory, arcname=".")
+    return buffer.getvalue()
+
+
+def _ray_execute(identity: dict[str, Any], run_dir: str, ctx: dict[str, Any], token: str, transfer: str) -> dict[str, Any]:
+    """Body of the Ray task: run the job on this node, in place (shared file system) or in a temporary folder.
+
+    :return: ``{"outcome": Outcome.to_dict(), "archive": tar.gz bytes of the job directory or None}``
+    """
+    job = Job.from_identity(identity)
+    exec_ctx = ExecContext(**{**ctx, "python": None})  # the node's own interpreter
+    try:
+        shared = (Path(run_dir) / RAY_TOKEN).read_text().strip() == token
+    except OSError:
+        shared = False
+    if transfer == "shared" or (transfer == "auto" and shared):
+        return {"outcome": execute_job(job, Path(run_dir), exec_ctx).to_dict(), "archive": None}
+    with tempfile.TemporaryDirectory(prefix="staq-benchmark-") as tmp:
+        outcome = execute_job(job, Path(tmp), exec_ctx)
+        archive = _tar_dir(job_dir(Path(tmp), job))
+    return {"outcome": outcome.to_dict(), "archive": archive}
+
+
+def _unpack(archive: bytes, run_dir: Path, job: Job) -> None:
+    """Install a job directory shipped back by a Ray task (atomically: extract beside, then rename)."""
+    move_aside(run_dir, job)
+    target = job_dir(run_dir, job)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    incoming = target.with_name(f".{target.name}.incoming-{uuid.uuid4().hex[:8]}")
+    with tarfile.open(fileobj=io.BytesIO(archive), mode="r:gz") as tar:
+        tar.extractall(incoming, filter="data")
+    os.replace(incoming, target)
+
+
+class RayLauncher:
+    """Run every job as a Ray task executing the same zoo command on whichever node Ray schedules it.
+
+    Results reach ``run_dir`` directly when it is on a file system the node shares with the driver (detected
+    with a token file), otherwise the task ships the job directory back as a tar.gz (``transfer="copy"``).
+    Each node needs this project's Python environment (``pip install -e '.[ray]'``); the ``benchmark``
+    code itself is sent by value.
+
+    :param address: Ray address (``"auto"``, ``"ray://host:10001"``); ``None`` starts a local instance
+        unless Ray is already initialised
+    :param transfer: ``"auto"`` (shared file system if detected, else copy), ``"shared"`` or ``"copy"``
+    :param cpus_per_job: Ray CPUs reserved per task
+    :param max_in_flight: cap on submitted-but-unfinished tasks (``None``: submit everything, Ray queues)
+    :param init_kwargs: extra ``ray.init`` keyword arguments (e.g. ``num_cpus`` for a local instance)
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        transfer: Transfer = "auto",
+        cpus_per_job: float = 1.0,
+        max_in_flight: int | None = None,
+        init_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if transfer not in ("auto", "shared", "copy"):
+            raise ValueError(f"RayLauncher: transfer must be 'auto', 'shared' or 'copy', got {transfer!r}")
+        if cpus_per_job <= 0:
+            raise ValueError(f"RayLauncher: cpus_per_job must be > 0, got {cpus_per_job}")
+        if max_in_flight is not None and max_in_flight < 1:
+            raise ValueError(f"RayLauncher: max_in_flight must be >= 1 or None, got {max_in_flight}")
+        self.address = address
+        self.transfer = transfer
+        self.cpus_per_job = cpus_per_job
+        self.max_in_flight = max_in_flight
+        self.init_kwargs = init_kwargs or {}
+
+    def run(self, jobs: Sequence[Job], run_dir: Path, ctx: ExecContext, monitor: Monitor) -> list[Outcome]:
+        """Execute ``jobs`` as Ray tasks; on KeyboardInterrupt the tasks are cancelled, then the interrupt re-raised."""
+        ray = _import_ray()
+        import benchmark.grid
+
+        for module in (benchmark.grid, sys.modules[__name__]):  # nodes need not have the benchmark package
+            ray.cloudpickle.register_pickle_by_value(module)
+        if not ray.is_initialized():
+            ray.init(address=self.address, **self.init_kwargs)
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        token = uuid.uuid4().hex
+        (run_dir / RAY_TOKEN).write_text(token)
+        task = ray.remote(num_cpus=self.cpus_per_job, max_retries=0)(_ray_execute)
+        ctx_dict = asdict(ctx)
+
+        pending = list(jobs)
+        in_flight: dict[Any, Job] = {}
+        outcomes: list[Outcome] = []
+        cap = self.max_in_flight or len(jobs) or 1
+        try:
+            while pending or in_flight:
+                while pending and len(in_flight) < cap:
+                    job = pending.pop(0)
+                    ref = task.remote(job.identity(), str(run_dir.resolve()), ctx_dict, token, self.transfer)
+                    in_flight[ref] = job
+                    monitor.started(job)
+                ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=0.5)
+                if not ready:
+                    monitor.tick()
+                    continue
+                for ref in ready:
+                    job = in_flight.pop(ref)
+                    outcome = self._collect(ray, ref, job, run_dir)
+                    outcomes.append(outcome)
+                    monitor.finished(outcome)
+        except BaseException:
+            for ref in in_flight:
+                ray.cancel(ref)  # KeyboardInterrupt inside the task: execute_job kills the zoo process
+            raise
+        return outcomes
+
+    @staticmethod
+    def _collect(ray: Any, ref: Any, job: Job, run_dir: Path) -> Outcome:
+        try:
+            result = ray.get(ref)
+        except Exception as exc:  # noqa: BLE001 -- the task itself died (node lost, worker crash...)
+            return Outcome(job, "failed", 0.0, None, f"ray task failed: {type(exc).__name__}: {exc}")
+        outcome = Outcome.from_dict(result["outcome"])
+        if result["archive"] is not None:
+            _unpack(result["archive"], run_dir, job)
+        return outcome
+
+
+def make_launcher(
+    kind: str,
+    n_jobs: int,
+    address: str | None = None,
+    transfer: Transfer = "auto",
+    explicit_jobs: bool = False,
+) -> LocalLauncher | RayLauncher:
+    """Launcher for ``--launcher`` (``"local"`` or ``"ray"``); for Ray, ``--jobs`` caps in-flight tasks if given."""
+    if kind == "local":
+        return LocalLauncher(n_jobs)
+    if kind == "ray":
+        return RayLauncher(address=address, transfer=transfer, max_in_flight=n_jobs if explicit_jobs else None)
+    raise ValueError(f"unknown launcher {kind!r}; use 'local' or 'ray'")
+

@@ -1,0 +1,162 @@
+"""Named benchmark grids: ``smoke``, ``cpu``, ``paper`` and ``ablation-m``.
+
+Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
+(``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
+:func:`benchmark.grid.expand_grid`). The ``paper`` and ``ablation-m`` presets add none: they are the
+paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke`` and ``cpu`` shrink the budgets
+that are counted in environment steps (learning starts, policy update interval, entropy decay,
+exploration decay, rollout length) so that short runs still learn something.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from benchmark.grid import Job, expand_grid
+
+__all__ = ["BASELINES", "PAPER_ALGOS", "PAPER_ENVS", "PRESETS", "Preset", "get_preset"]
+
+PAPER_ALGOS: tuple[str, ...] = ("staq", "ppo", "trpo", "mdqn", "dqn")
+"""StaQ and the paper's four baselines, in the order of the paper's Table 2."""
+
+BASELINES: tuple[str, ...] = PAPER_ALGOS[1:]
+
+CLASSIC_ENVS: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
+MUJOCO_ENVS: tuple[str, ...] = tuple(
+    f"Discrete{name}-v4" for name in ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid")
+)
+MINATAR_ENVS: tuple[str, ...] = tuple(
+    f"MinAtar/{game}-v1" for game in ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")
+)
+PAPER_ENVS: tuple[str, ...] = CLASSIC_ENVS + MUJOCO_ENVS + MINATAR_ENVS
+"""The 14 environments of the paper (Sec. 6, Table 2), in the table's order."""
+
+MEMORY_SIZES: tuple[int, ...] = (1, 50, 100, 300, 500)
+"""Memory sizes M of the ablation (paper Fig. 3 right, Fig. 9)."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named grid of jobs.
+
+    :param name: preset name (``--preset``)
+    :param description: one line for ``--list-presets``
+    :param algos: algorithm labels
+    :param envs: env ids; those whose optional package is missing are skipped at run time, with a message
+    :param seeds: seeds
+    :param steps: environment steps per job
+    :param eval_freq: evaluation period in environment steps
+    :param eval_episodes: episodes per evaluation (deterministic policy)
+    :param overrides: ``--hyperparams`` per zoo algorithm / label / ``"*"``
+    """
+
+    name: str
+    description: str
+    algos: tuple[str, ...]
+    envs: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int
+    eval_freq: int
+    eval_episodes: int
+    overrides: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+
+    def jobs(self) -> list[Job]:
+        """The preset's jobs (every env, available or not)."""
+        return expand_grid(
+            self.algos, self.envs, self.seeds, self.steps, self.eval_freq, self.eval_episodes, self.overrides
+        )
+
+
+# --- smoke: every algorithm, 2 classic envs, 1 seed, 3000 steps: a few minutes on 2 cores --------------------
+SMOKE_OVERRIDES: dict[str, dict[str, str]] = {
+    # StaQ: a new Q-function every 250 steps (paper: 5000), a stack of at most 10, entropy annealed over 2K steps
+    "staq": {
+        "policy_update_interval": "250",
+        "memory_size": "10",
+        "learning_starts": "250",
+        "ent_decay_steps": "2000",
+    },
+    # (M-)DQN: learn from step 500, epsilon decayed over the first 30% of the run, frequent target syncs
+    "dqn": {"learning_starts": "500", "exploration_fraction": "0.3", "target_update_interval": "100"},
+    "mdqn": {"learning_starts": "500", "exploration_fraction": "0.3", "target_update_interval": "100"},
+    # PPO / TRPO: short rollouts so that 3000 steps give several policy updates (paper horizon: 2048)
+    "ppo": {"n_steps": "128", "batch_size": "64"},
+    "trpo": {"n_steps": "128", "batch_size": "64"},
+}
+
+# --- cpu: classic control, 3 seeds, 150K steps: an afternoon on a laptop ---------------------------------------
+CPU_OVERRIDES: dict[str, dict[str, str]] = {
+    # StaQ: 150 policy updates in 150K steps (paper: 1000 in 5M), M=100, entropy annealed over the first 50K steps
+    "staq": {
+        "policy_update_interval": "1000",
+        "memory_size": "100",
+        "learning_starts": "1000",
+        "ent_decay_steps": "50000",
+    },
+    # (M-)DQN: epsilon decayed over the first 15K steps (paper: 20K of 5M, i.e. the same absolute scale)
+    "dqn": {"learning_starts": "1000", "exploration_fraction": "0.1"},
+    "mdqn": {"learning_starts": "1000", "exploration_fraction": "0.1"},
+    # PPO / TRPO: horizon 1024 instead of 2048: ~146 updates in 150K steps
+    "ppo": {"n_steps": "1024"},
+    "trpo": {"n_steps": "1024"},
+}
+
+PRESETS: dict[str, Preset] = {
+    preset.name: preset
+    for preset in (
+        Preset(
+            name="smoke",
+            description="every algorithm on CartPole-v1 and Acrobot-v1, 1 seed, 3000 steps (a few minutes, 2 cores)",
+            algos=PAPER_ALGOS,
+            envs=("CartPole-v1", "Acrobot-v1"),
+            seeds=(0,),
+            steps=3_000,
+            eval_freq=1_000,
+            eval_episodes=3,
+            overrides=SMOKE_OVERRIDES,
+        ),
+        Preset(
+            name="cpu",
+            description="classic control (LunarLander-v3 only with box2d), 3 seeds, 150K steps (an afternoon)",
+            algos=PAPER_ALGOS,
+            envs=CLASSIC_ENVS,
+            seeds=(0, 1, 2),
+            steps=150_000,
+            eval_freq=5_000,
+            eval_episodes=10,
+            overrides=CPU_OVERRIDES,
+        ),
+        Preset(
+            name="paper",
+            description="the paper's protocol: 14 envs, 10 seeds, 5M steps, eval every 100K steps over 50 episodes",
+            algos=PAPER_ALGOS,
+            envs=PAPER_ENVS,
+            seeds=tuple(range(10)),
+            steps=5_000_000,
+            eval_freq=100_000,
+            eval_episodes=50,
+        ),
+        Preset(
+            name="ablation-m",
+            description="StaQ memory ablation M in {1,50,100,300,500}: Acrobot + 5 MuJoCo envs, 5 seeds, 5M steps",
+            algos=tuple(f"staq-M{m}" for m in MEMORY_SIZES),
+            envs=("Acrobot-v1", *MUJOCO_ENVS),
+            seeds=tuple(range(5)),
+            steps=5_000_000,
+            eval_freq=100_000,
+            eval_episodes=50,
+        ),
+    )
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name``.
+
+    :raises ValueError: unknown name (the message lists the known ones)
+    """
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None

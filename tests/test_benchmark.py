@@ -1,0 +1,463 @@
+"""Tests of the benchmark package: job identity, runner (resume, interrupt, failure), report, Ray launcher.
+
+Runner mechanics use a fake zoo module (``fakezoo``, written into a temporary folder) that writes an
+``evaluations.npz`` in milliseconds; the end-to-end test runs the real ``smoke`` preset through RL-Zoo.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # plain `pytest` (not `python -m pytest`) does not put the root on sys.path
+    sys.path.insert(0, str(ROOT))
+
+from benchmark import report
+from benchmark import run as bench_run
+from benchmark.grid import Job, build_command, expand_grid, parse_algo_label
+from benchmark.launchers import (
+    DONE,
+    FAILED,
+    ExecContext,
+    LocalLauncher,
+    is_complete,
+    job_dir,
+)
+from benchmark.presets import PAPER_ENVS, get_preset
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+FAKE_ZOO = textwrap.dedent(
+    '''
+    """Stand-in for the zoo CLI: parses the same flags, writes an evaluations.npz like EvalCallback."""
+    import argparse, os, sys, time
+    import numpy as np
+
+    p = argparse.ArgumentParser()
+    for flag in ("--algo", "--env", "-f", "--conf-file"):
+        p.add_argument(flag)
+    for flag in ("--seed", "-n", "--eval-freq", "--eval-episodes", "--num-threads"):
+        p.add_argument(flag, type=int)
+    p.add_argument("--hyperparams", nargs="+", default=[])
+    args = p.parse_args()
+    with open(os.environ["FAKEZOO_COUNTER"], "a") as f:
+        f.write(f"{args.env} {args.algo} {args.seed} {os.getpid()}\\n")
+    if args.env == "Fail-v0":
+        print("boom: failing on purpose", file=sys.stderr)
+        sys.exit(3)
+    if args.env == "Slow-v0":
+        time.sleep(120)
+    save = os.path.join(args.f, args.algo, args.env.replace("/", "-") + "_1")
+    os.makedirs(save, exist_ok=True)
+    t = np.arange(args.eval_freq, args.n + 1, args.eval_freq)
+    r = np.tile(np.arange(len(t), dtype=float)[:, None] + args.seed, (1, args.eval_episodes))
+    np.savez(os.path.join(save, "evaluations.npz"), timesteps=t, results=r, ep_lengths=np.ones_like(r))
+    '''
+)
+
+
+@pytest.fixture
+def fakezoo(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Install the fake zoo module on the children's PYTHONPATH; returns the counter file (one line per launch)."""
+    module_dir = tmp_path / "fakemods"
+    module_dir.mkdir()
+    (module_dir / "fakezoo.py").write_text(FAKE_ZOO)
+    counter = tmp_path / "launches.txt"
+    counter.touch()
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(module_dir), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("FAKEZOO_COUNTER", str(counter))
+    return counter
+
+
+def _launches(counter: Path) -> list[str]:
+    return [line for line in counter.read_text().splitlines() if line]
+
+
+def _fake_args(out: Path, envs: list[str], *extra: str) -> list[str]:
+    return [
+        "--algos", "ppo", "dqn",
+        "--envs", *envs,
+        "--seeds", "0", "1",
+        "--steps", "300",
+        "--eval-freq", "100",
+        "--eval-episodes", "2",
+        "--out", str(out),
+        "--entry-point", "fakezoo",
+        "--jobs", "2",
+        "--no-live",
+        *extra,
+    ]  # fmt: skip
+
+
+def _assert_png(path: Path) -> None:
+    import matplotlib.image
+
+    assert path.read_bytes()[:8] == PNG_SIGNATURE, f"{path} is not a PNG"
+    image = matplotlib.image.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 50 and image.shape[1] > 50
+
+
+# ------------------------------------------------------------------------------------------- grid and presets
+def test_job_directory_is_deterministic_and_depends_on_every_identity_field() -> None:
+    job = Job.make("staq", "MinAtar/Breakout-v1", 3, 1000, 100, 5, {"learning_starts": "10"})
+    same = Job.make("staq", "MinAtar/Breakout-v1", 3, 1000, 100, 5, {"learning_starts": "10"})
+    assert job.relpath == same.relpath
+    assert job.relpath.startswith("MinAtar-Breakout-v1/staq/seed-3_steps-1000_")
+    variants = [
+        Job.make("staq", "MinAtar/Breakout-v1", 4, 1000, 100, 5, {"learning_starts": "10"}),
+        Job.make("staq", "MinAtar/Breakout-v1", 3, 2000, 100, 5, {"learning_starts": "10"}),
+        Job.make("staq", "MinAtar/Breakout-v1", 3, 1000, 100, 5, {"learning_starts": "20"}),
+        Job.make("staq", "MinAtar/Breakout-v1", 3, 1000, 200, 5, {"learning_starts": "10"}),
+        Job.make("staq-M50", "MinAtar/Breakout-v1", 3, 1000, 100, 5, {"learning_starts": "10"}),
+    ]
+    assert len({v.relpath for v in variants} | {job.relpath}) == len(variants) + 1
+    assert Job.from_identity(json.loads(json.dumps(job.identity()))) == job
+
+
+def test_ablation_label_runs_staq_with_its_memory_size_override() -> None:
+    assert parse_algo_label("staq-M50") == ("staq", {"memory_size": "50"})
+    assert parse_algo_label("ppo") == ("ppo", {})
+    (job,) = expand_grid(["staq-M50"], ["Acrobot-v1"], [0], 1000, 100, 5, {"staq": {"memory_size": "5", "x": "1"}})
+    assert job.algo == "staq" and dict(job.hyperparams) == {"memory_size": "50", "x": "1"}
+    with pytest.raises(ValueError, match="label"):
+        parse_algo_label("staq M50")
+
+
+def test_invalid_job_arguments_are_rejected_with_the_argument_name() -> None:
+    with pytest.raises(ValueError, match="eval_freq"):
+        Job.make("ppo", "CartPole-v1", 0, 1000, 2000, 5)
+    with pytest.raises(ValueError, match="steps"):
+        Job.make("ppo", "CartPole-v1", 0, 0, 1, 5)
+
+
+def test_build_command_is_a_zoo_train_command_with_budget_eval_protocol_and_overrides(tmp_path: Path) -> None:
+    job = Job.make("staq-M50", "CartPole-v1", 2, 5000, 1000, 7, {"learning_starts": "100"})
+    conf = tmp_path / "staq.yml"
+    cmd = build_command(job, tmp_path / "zoo", "python", "staq_sb3.zoo", conf, num_threads=1)
+    assert cmd[:4] == ["python", "-m", "staq_sb3.zoo", "train"]
+    text = " ".join(cmd)
+    for piece in ("--algo staq", "--env CartPole-v1", "--seed 2", "-n 5000", "--eval-freq 1000",
+                  "--eval-episodes 7", f"-f {tmp_path / 'zoo'}", "--num-threads 1", f"--conf-file {conf}"):  # fmt: skip
+        assert piece in text
+    assert cmd[cmd.index("--hyperparams") + 1 :] == ["learning_starts:100", "memory_size:50"]
+    plain = build_command(job, tmp_path / "zoo", "python", "rl_zoo3.train", None)
+    assert plain[3] == "--algo" and "--conf-file" not in plain
+
+
+def test_presets_match_the_papers_protocol_and_the_required_grids() -> None:
+    smoke = get_preset("smoke")
+    assert set(smoke.algos) == {"staq", "ppo", "trpo", "dqn", "mdqn"}
+    assert smoke.envs == ("CartPole-v1", "Acrobot-v1") and len(smoke.seeds) == 1 and smoke.steps <= 10_000
+    paper = get_preset("paper")
+    assert paper.envs == PAPER_ENVS and len(PAPER_ENVS) == 14
+    assert (len(paper.seeds), paper.steps, paper.eval_freq, paper.eval_episodes) == (10, 5_000_000, 100_000, 50)
+    assert not paper.overrides
+    ablation = get_preset("ablation-m")
+    assert {dict(j.hyperparams)["memory_size"] for j in ablation.jobs()} == {"1", "50", "100", "300", "500"}
+    cpu = get_preset("cpu")
+    assert len(cpu.seeds) == 3 and 100_000 <= cpu.steps <= 200_000 and "LunarLander-v3" in cpu.envs
+    with pytest.raises(ValueError, match="known presets"):
+        get_preset("nope")
+
+
+def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> None:
+    args = bench_run.parse_args(["--preset", "smoke", "--envs", "CartPole-v1", "--steps", "500", "--out", "x",
+                                 "--hyperparams", "ppo.n_epochs:2", "gamma:0.9"])  # fmt: skip
+    jobs = bench_run.plan_jobs(args)
+    assert len(jobs) == 5 and {j.env for j in jobs} == {"CartPole-v1"} and all(j.eval_freq <= 500 for j in jobs)
+    ppo = next(j for j in jobs if j.label == "ppo")
+    assert dict(ppo.hyperparams)["n_epochs"] == "2" and dict(ppo.hyperparams)["gamma"] == "0.9"
+    assert "n_epochs" not in dict(next(j for j in jobs if j.label == "dqn").hyperparams)
+
+
+# ---------------------------------------------------------------------------------------------------- runner
+def test_resume_skips_finished_jobs(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    assert bench_run.main(_fake_args(out, ["CartPole-v1"])) == 0
+    assert len(_launches(fakezoo)) == 4
+    markers = sorted((out / "jobs").glob(f"**/{DONE}"))
+    assert len(markers) == 4
+    done = json.loads(markers[0].read_text())
+    assert done["returncode"] == 0 and done["wall_time_s"] >= 0 and "fakezoo" in done["command"]
+    mtimes = [m.stat().st_mtime_ns for m in markers]
+
+    assert bench_run.main(_fake_args(out, ["CartPole-v1"])) == 0
+    assert len(_launches(fakezoo)) == 4, "the second invocation must launch nothing"
+    assert [m.stat().st_mtime_ns for m in markers] == mtimes
+
+
+def test_interrupted_job_is_rerun_and_never_reported_complete(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    job = Job.make("ppo", "CartPole-v1", 0, 300, 100, 2)
+    partial = job_dir(out, job)
+    (partial / "zoo/ppo/CartPole-v1_1").mkdir(parents=True)
+    (partial / "job.json").write_text(json.dumps({"job": job.identity()}))
+    np.savez(partial / "zoo/ppo/CartPole-v1_1/evaluations.npz", timesteps=np.array([100]), results=np.ones((1, 2)))
+    assert not is_complete(out, job)
+    records, notes = report.load_run(out)
+    assert records == [] and any("incomplete" in n for n in notes)
+    assert len(report.load_run(out, include_incomplete=True)[0]) == 1
+
+    assert bench_run.main(_fake_args(out, ["CartPole-v1"])) == 0
+    assert len(_launches(fakezoo)) == 4, "the interrupted job is run again"
+    assert is_complete(out, job)
+    moved = list((out / "attempts").glob(f"{job.relpath}/*"))
+    assert len(moved) == 1 and not (moved[0] / DONE).exists()
+    records, _ = report.load_run(out)
+    assert len(records) == 4 and all(r.complete for r in records)
+
+
+def test_failed_job_leaves_failed_marker_with_stderr_and_exit_status_1(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    assert bench_run.main(_fake_args(out, ["CartPole-v1", "Fail-v0"])) == 1
+    failed = sorted((out / "jobs").glob(f"**/{FAILED}"))
+    assert len(failed) == 4 and all("Fail-v0" in str(p) for p in failed)
+    record = json.loads(failed[0].read_text())
+    assert record["returncode"] == 3 and "boom: failing on purpose" in record["stderr_tail"]
+    assert not any((p.parent / DONE).exists() for p in failed)
+    assert len(list((out / "jobs").glob(f"**/{DONE}"))) == 4
+
+    assert bench_run.main(_fake_args(out, ["CartPole-v1", "Fail-v0"], "--skip-failed")) == 1
+    assert len(_launches(fakezoo)) == 8, "--skip-failed launches nothing"
+    assert bench_run.main(_fake_args(out, ["CartPole-v1", "Fail-v0"])) == 1
+    assert len(_launches(fakezoo)) == 12, "failed jobs are retried by default"
+    assert len(list((out / "attempts").glob("**/FAILED.json"))) == 4
+
+
+def test_job_timeout_kills_the_process_and_marks_it_failed(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    job = Job.make("ppo", "Slow-v0", 0, 300, 100, 2)
+    (outcome,) = LocalLauncher(1).run([job], out, ExecContext("fakezoo", timeout_s=1.0), _NullMonitor())
+    assert outcome.status == "failed" and "timed out" in outcome.message
+    assert not is_complete(out, job) and (job_dir(out, job) / FAILED).is_file()
+    pid = int(_launches(fakezoo)[0].split()[-1])
+    _assert_dead(pid)
+
+
+def test_interrupting_the_runner_kills_running_jobs_and_leaves_no_done_marker(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "benchmark.run", *_fake_args(out, ["Slow-v0"])]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ["PYTHONPATH"]])}
+    runner = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while len(_launches(fakezoo)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert len(_launches(fakezoo)) == 2, runner.communicate(timeout=30)[0].decode()
+    runner.send_signal(signal.SIGINT)
+    output = runner.communicate(timeout=60)[0].decode()
+    assert runner.returncode == 130, output
+    for line in _launches(fakezoo):
+        _assert_dead(int(line.split()[-1]))
+    assert not list((out / "jobs").glob(f"**/{DONE}"))
+    reasons = [json.loads(p.read_text())["reason"] for p in (out / "jobs").glob(f"**/{FAILED}")]
+    assert reasons and all("interrupted" in r for r in reasons)
+
+
+class _NullMonitor:
+    def started(self, job: Job) -> None:
+        pass
+
+    def finished(self, outcome: object) -> None:
+        pass
+
+    def tick(self) -> None:
+        pass
+
+
+def _assert_dead(pid: int) -> None:
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        # a zombie still answers kill(0): check its state
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
+                return
+        except OSError:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"process {pid} is still running")
+
+
+# ---------------------------------------------------------------------------------------------------- report
+def _write_run(out: Path, label: str, env: str, seed: int, timesteps: list[int], returns: list[float]) -> None:
+    """A hand-made complete job: job.json, DONE.json and an evaluations.npz with 2 episodes per evaluation."""
+    job = Job.make(label, env, seed, max(timesteps), timesteps[0], 2)
+    directory = job_dir(out, job)
+    save = directory / "zoo" / job.algo / f"{env.replace('/', '-')}_1"
+    save.mkdir(parents=True)
+    r = np.asarray(returns, dtype=float)[:, None]
+    np.savez(save / "evaluations.npz", timesteps=np.asarray(timesteps), results=np.hstack([r - 1.0, r + 1.0]))
+    (directory / "job.json").write_text(json.dumps({"job": job.identity()}))
+    evaluations = (save / "evaluations.npz").relative_to(directory).as_posix()
+    (directory / DONE).write_text(json.dumps({"job": job.identity(), "returncode": 0, "evaluations": evaluations}))
+
+
+@pytest.fixture
+def hand_made_run(tmp_path: Path) -> Path:
+    out = tmp_path / "hand"
+    t = [100, 200, 300]
+    # CartPole-v1 staq: finals 30, 60, 30 -> mean 40, std sqrt((100 + 400 + 100) / 3) = sqrt(200)
+    #   oscillation per seed: (10 + 10) / 2 = 10, (20 + 20) / 2 = 20, 0 -> mean 10, std sqrt(200 / 3)
+    _write_run(out, "staq", "CartPole-v1", 0, t, [10, 20, 30])
+    _write_run(out, "staq", "CartPole-v1", 1, t, [20, 40, 60])
+    _write_run(out, "staq", "CartPole-v1", 2, t, [30, 30, 30])
+    # CartPole-v1 dqn: finals 100, 0 -> mean 50, std 50; oscillation (100 + 0) / 2 = 50 and 0 -> mean 25
+    _write_run(out, "dqn", "CartPole-v1", 0, t, [0, 100, 100])
+    _write_run(out, "dqn", "CartPole-v1", 1, t, [0, 0, 0])
+    # LunarLander-v3 ppo (paper's v2 value 227), one seed: final -10, std 0, oscillation (15 + 15) / 2 = 15
+    _write_run(out, "ppo", "LunarLander-v3", 4, t, [-10, -25, -10])
+    # Memory ablation on DiscreteHopper-v4 (Hopper-v4 in the paper; n/a for ablation labels)
+    _write_run(out, "staq-M1", "DiscreteHopper-v4", 0, t, [1, 2, 3])
+    _write_run(out, "staq-M1", "DiscreteHopper-v4", 1, t, [1, 2, 5])
+    _write_run(out, "staq-M50", "DiscreteHopper-v4", 0, t, [1, 5, 9])
+    _write_run(out, "dqn", "DiscreteHopper-v4", 0, t, [7, 7, 7])
+    # An interrupted job that must not be reported
+    job = Job.make("ppo", "CartPole-v1", 0, 300, 100, 2)
+    (job_dir(out, job)).mkdir(parents=True)
+    (job_dir(out, job) / "job.json").write_text(json.dumps({"job": job.identity()}))
+    return out
+
+
+def test_report_on_a_hand_made_run_dir_computes_means_stds_and_paper_values(hand_made_run: Path) -> None:
+    written = report.write_report(hand_made_run)
+    table = {(r.env, r.algo): r for r in report.final_table(report.group_runs(report.load_run(hand_made_run)[0])[0])
+             .itertuples()}  # fmt: skip
+    staq = table[("CartPole-v1", "staq")]
+    assert staq.n_seeds == 3 and staq.steps == "300" and staq.seeds == "0 1 2"
+    assert staq.final_mean == pytest.approx(40.0) and staq.final_std == pytest.approx(math.sqrt(200.0))
+    assert staq.paper == 500
+    dqn = table[("CartPole-v1", "dqn")]
+    assert (dqn.final_mean, dqn.final_std, dqn.paper) == (pytest.approx(50.0), pytest.approx(50.0), 463)
+    ppo = table[("LunarLander-v3", "ppo")]
+    assert (ppo.final_mean, ppo.final_std, ppo.paper, ppo.n_seeds) == (pytest.approx(-10.0), 0.0, 227, 1)
+    assert table[("DiscreteHopper-v4", "dqn")].paper == 2279
+    assert math.isnan(table[("DiscreteHopper-v4", "staq-M1")].paper)
+    assert len(table) == 6
+
+    csv = report.pd.read_csv(written["results_csv"])
+    assert len(csv) == 6 and set(csv.columns) >= {"env", "algo", "n_seeds", "steps", "final_mean", "final_std", "paper"}
+    markdown = Path(written["results_md"]).read_text()
+    assert "| CartPole-v1 | staq | 40.0 ± 14.1 | 500 | 3 | 300 |" in markdown
+    assert "| DiscreteHopper-v4 | staq-M50 | 9.0 ± 0.0 | n/a | 1 | 300 |" in markdown
+
+
+def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand_made_run: Path) -> None:
+    written = report.write_report(hand_made_run)
+    per_run = report.pd.read_csv(written["oscillation_runs_csv"])
+    staq = per_run[(per_run.env == "CartPole-v1") & (per_run.algo == "staq")].sort_values("seed")
+    assert staq.oscillation.tolist() == pytest.approx([10.0, 20.0, 0.0])
+    summary = report.pd.read_csv(written["oscillation_csv"]).set_index(["env", "algo"])
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_mean"] == pytest.approx(10.0)
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("CartPole-v1", "dqn"), "oscillation_mean"] == pytest.approx(25.0)
+    assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_mean"] == pytest.approx(15.0)
+    assert "| CartPole-v1 | staq | 10.0 ± 8.2 | 3 |" in Path(written["oscillation_md"]).read_text()
+    assert math.isnan(report.oscillation(np.array([3.0])))
+
+
+def test_report_stability_deviation_is_centred_on_the_across_seed_mean() -> None:
+    returns = np.array([[10.0, 20.0, 30.0], [20.0, 40.0, 60.0], [30.0, 30.0, 30.0]])
+    centred = report.stability_deviation(returns)
+    np.testing.assert_allclose(centred, [[-10, -10, -10], [0, 10, 20], [10, 0, -10]])
+    normalised = report.stability_deviation(returns, "normalised")
+    assert normalised[:, 0].tolist() == pytest.approx([-0.5, 0.0, 0.5])
+
+
+def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run: Path) -> None:
+    written = report.write_report(hand_made_run, hand_made_run / "rep", stability_mode="normalised")
+    envs = {"CartPole-v1", "LunarLander-v3", "DiscreteHopper-v4"}
+    assert {p.stem for p in written["curves"]} == envs | {"all"}
+    assert {p.stem for p in written["stability"]} == envs
+    assert [p.stem for p in written["ablation"]] == ["DiscreteHopper-v4"]
+    for path in [*written["curves"], *written["stability"], *written["ablation"]]:
+        _assert_png(path)
+    ablation = report.pd.read_csv(written["ablation_csv"])
+    assert ablation.M.tolist() == [1, 50]
+    assert ablation.final_mean.tolist() == pytest.approx([4.0, 9.0])
+    assert ablation.final_std.tolist() == pytest.approx([1.0, 0.0])
+    text = Path(written["report_md"]).read_text()
+    assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
+
+
+def test_report_cli_errors_clearly_on_a_directory_without_jobs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert report.main([str(tmp_path)]) == 1
+    assert "not a benchmark run directory" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------- end to end
+def _zoo_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("staq_sb3.zoo", "staq_sb3.staq", "staq_sb3.mdqn"))
+
+
+@pytest.mark.skipif(not _zoo_available(), reason="staq_sb3.zoo / StaQ / MDQN not importable yet")
+def test_smoke_preset_end_to_end(tmp_path: Path) -> None:
+    """Every algorithm of the smoke preset trains through RL-Zoo, then the report has every (env, algo) cell."""
+    out = tmp_path / "smoke"
+    assert bench_run.main(["--preset", "smoke", "--out", str(out), "--jobs", "2", "--no-live"]) == 0
+    written = report.write_report(out)
+    table = report.pd.read_csv(written["results_csv"])
+    preset = get_preset("smoke")
+    cells = {(r.env, r.algo) for r in table.itertuples()}
+    assert cells == {(env, algo) for env in preset.envs for algo in preset.algos}
+    assert (table.n_seeds == 1).all() and table.final_mean.notna().all()
+    assert (table.paper.notna()).all()
+    for path in [*written["curves"], *written["stability"]]:
+        _assert_png(path)
+    assert {p.stem for p in written["curves"]} == {"CartPole-v1", "Acrobot-v1", "all"}
+
+
+# ------------------------------------------------------------------------------------------------------- Ray
+@pytest.fixture(scope="module")
+def local_ray():  # type: ignore[no-untyped-def]
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.skipif(not _zoo_available(), reason="staq_sb3.zoo not importable yet")
+def test_ray_launcher_runs_smoke_jobs_on_a_local_instance(local_ray, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from benchmark.grid import resolve_entry_point
+    from benchmark.launchers import RayLauncher
+
+    smoke = get_preset("smoke")
+    jobs = [j for j in smoke.jobs() if j.env == "CartPole-v1" and j.label in ("trpo", "ppo")]
+    out = tmp_path / "ray"
+    outcomes = RayLauncher().run(jobs, out, ExecContext(resolve_entry_point()), _NullMonitor())
+    assert [o.status for o in outcomes] == ["done", "done"], [o.message for o in outcomes]
+    assert all(is_complete(out, j) for j in jobs)
+    written = report.write_report(out)
+    assert len(report.pd.read_csv(written["results_csv"])) == 2
+
+
+def test_ray_launcher_copies_results_back_without_a_shared_file_system(local_ray, tmp_path: Path, fakezoo: Path) -> None:  # type: ignore[no-untyped-def]
+    from benchmark.launchers import RayLauncher
+
+    jobs = expand_grid(["ppo"], ["CartPole-v1", "Fail-v0"], [0, 1], 300, 100, 2)
+    out = tmp_path / "ray-copy"
+    # Ray workers were started before the fixture set the variables: pass them explicitly
+    child_env = {name: os.environ[name] for name in ("PYTHONPATH", "FAKEZOO_COUNTER")}
+    ctx = ExecContext("fakezoo", env=child_env)
+    outcomes = RayLauncher(transfer="copy").run(jobs, out, ctx, _NullMonitor())
+    status = {(o.job.env, o.job.seed): o.status for o in outcomes}
+    assert status == {("CartPole-v1", 0): "done", ("CartPole-v1", 1): "done",
+                      ("Fail-v0", 0): "failed", ("Fail-v0", 1): "failed"}  # fmt: skip
+    records, _ = report.load_run(out)
+    assert sorted(r.job.seed for r in records) == [0, 1]
+    assert all((job_dir(out, j) / FAILED).is_file() for j in jobs if j.env == "Fail-v0")
