@@ -174,7 +174,10 @@ def policy_update_cost(device: th.device, repeats: int) -> list[Result]:
         model.num_timesteps = 50_000
     sync = device_sync(device)
     times = interleaved(
-        {f"M={m}": (lambda model=model: median_time(model._policy_update, repeats, sync)) for m, model in models.items()},
+        {
+            f"M={m}": (lambda model=model: median_time(model._policy_update, repeats, sync))
+            for m, model in models.items()
+        },
         rounds=2,
     )
     ratio = times["M=300"] / times["M=1"]
@@ -270,7 +273,13 @@ def memory(root: str) -> list[Result]:
     raw += 300 * 4 * sum(p.numel() for p in th.nn.Linear(256, 256).parameters())
     raw += 300 * 4 * sum(p.numel() for p in th.nn.Linear(256, N_ACTIONS).parameters())
     return [
-        Result("stack bytes / raw weight bytes, M=300", stored / raw, 1.1, "<=", f"{stored / 1e6:.1f} MB for {raw / 1e6:.1f} MB of weights"),
+        Result(
+            "stack bytes / raw weight bytes, M=300",
+            stored / raw,
+            1.1,
+            "<=",
+            f"{stored / 1e6:.1f} MB for {raw / 1e6:.1f} MB of weights",
+        ),
         Result(
             "resident memory: StaQ M=300 / DQN (50K buffer)",
             rss["staq"] / rss["dqn"],
@@ -299,7 +308,15 @@ def gpu_acting(device: th.device, steps: int) -> list[Result]:
 
     run()
     rate = statistics.median(run() for _ in range(3))
-    return [Result("deterministic acting steps/s, M=300, DiscreteHopper-v4", rate, 1460.0, ">=", "paper: StaQ 640, DQN 1460 (V100)")]
+    return [
+        Result(
+            "deterministic acting steps/s, M=300, DiscreteHopper-v4",
+            rate,
+            1460.0,
+            ">=",
+            "paper: StaQ 640, DQN 1460 (V100)",
+        )
+    ]
 
 
 def gpu_training(device: th.device, steps: int) -> list[Result]:
@@ -316,7 +333,13 @@ def gpu_training(device: th.device, steps: int) -> list[Result]:
     th.cuda.set_sync_debug_mode(0)
     syncs = sum("synchroniz" in str(w.message) for w in caught) / 100
     return [
-        Result("learn() steps/s on GPU: M=300 / M=1", rates[300] / rates[1], 0.95, ">=", f"M=300 {rates[300]:.0f}, M=1 {rates[1]:.0f} steps/s"),
+        Result(
+            "learn() steps/s on GPU: M=300 / M=1",
+            rates[300] / rates[1],
+            0.95,
+            ">=",
+            f"M=300 {rates[300]:.0f}, M=1 {rates[1]:.0f} steps/s",
+        ),
         Result("device-to-host syncs per training step", syncs, 1.0, "<=", "the action sent to the environment is one"),
     ]
 
@@ -338,7 +361,9 @@ def machine_description(device: th.device, threads: int) -> str:
     except (OSError, StopIteration):
         pass
     gpu = f", GPU {th.cuda.get_device_name(device)}" if device.type == "cuda" else ""
-    return f"{cpu}, {th.get_num_threads()} torch thread(s) (asked {threads}){gpu}; torch {th.__version__}, device {device}"
+    return (
+        f"{cpu}, {th.get_num_threads()} torch thread(s) (asked {threads}){gpu}; torch {th.__version__}, device {device}"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -351,7 +376,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
-    device = th.device("cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device))
+    device = th.device(
+        "cuda"
+        if args.device == "auto" and th.cuda.is_available()
+        else ("cpu" if args.device == "auto" else args.device)
+    )
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
     sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])
     results: list[Result] = []

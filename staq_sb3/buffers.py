@@ -154,5 +154,7 @@ class LogitsReplayBuffer(ReplayBuffer):
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
-        next_logits = self._next_logits[th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)]
+        next_logits = self._next_logits[
+            th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
+        ]
         return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)), next_logits=next_logits)

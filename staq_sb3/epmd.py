@@ -95,9 +95,7 @@ def apply_to_weights(weights: th.Tensor, update: PolicyUpdate) -> th.Tensor:
     return th.cat([update.scale * kept, kept.new_tensor([update.new_weight])])
 
 
-def apply_to_logits(
-    xi: th.Tensor, update: PolicyUpdate, q_new: th.Tensor, q_evicted: th.Tensor | None
-) -> th.Tensor:
+def apply_to_logits(xi: th.Tensor, update: PolicyUpdate, q_new: th.Tensor, q_evicted: th.Tensor | None) -> th.Tensor:
     """Logits after ``update``: ``beta * xi + w_new * Q_new - (beta * w_oldest) * Q_oldest`` (SPEC Sec. 7).
 
     :param xi: logits before the update, ``(..., n_actions)``.

@@ -7,6 +7,8 @@ slot in place and, once full, overwrites the oldest.
 
 from __future__ import annotations
 
+import itertools
+
 import torch as th
 import torch.nn.functional as F
 from torch import nn
@@ -55,7 +57,7 @@ class StackedQNet(nn.Module):
         self.activation = activation_fn()
         sizes = [n_inputs, *self.net_arch, n_actions]
         self.n_layers = len(sizes) - 1
-        for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
             self.register_buffer(f"weight_{i}", th.zeros(capacity, n_out, n_in))
             self.register_buffer(f"bias_{i}", th.zeros(capacity, n_out))
         self.register_buffer("slot_weights", th.zeros(capacity))
@@ -114,7 +116,9 @@ class StackedQNet(nn.Module):
         for i, lin in enumerate(layers):
             w, b = self.layer(i)
             if lin.weight.shape != w.shape[1:]:
-                raise ValueError(f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[1:])}")
+                raise ValueError(
+                    f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[1:])}"
+                )
             w[slot].copy_(lin.weight)
             b[slot].copy_(lin.bias)
         self.slot_weights[slot] = weight

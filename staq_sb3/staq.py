@@ -268,7 +268,9 @@ class StaQ(OffPolicyAlgorithm):
             actions = self._behavior_actions(self._acting_logits())
         return actions, actions
 
-    def _next_state_logits(self, new_obs: np.ndarray, terminal: np.ndarray | None, ended: list[int]) -> tuple[th.Tensor, th.Tensor]:
+    def _next_state_logits(
+        self, new_obs: np.ndarray, terminal: np.ndarray | None, ended: list[int]
+    ) -> tuple[th.Tensor, th.Tensor]:
         """(``xi`` of ``new_obs``, to act on next; ``xi`` of the transitions' next states, to store).
 
         They differ only for the envs in ``ended``: after a reset, ``new_obs`` is the next episode's

@@ -19,10 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # plain `pytest` (not `python -m pytest`) does not put the root on sys.path
-    sys.path.insert(0, str(ROOT))
-
 from benchmark import report
 from benchmark import run as bench_run
 from benchmark.grid import Job, build_command, expand_grid, parse_algo_label
@@ -36,6 +32,7 @@ from benchmark.launchers import (
 )
 from benchmark.presets import PAPER_ENVS, get_preset
 
+ROOT = Path(__file__).resolve().parent.parent  # benchmark/ is importable: setup.cfg sets pytest's pythonpath
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 FAKE_ZOO = textwrap.dedent(
@@ -393,7 +390,9 @@ def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run:
     assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
 
 
-def test_report_cli_errors_clearly_on_a_directory_without_jobs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_report_cli_errors_clearly_on_a_directory_without_jobs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert report.main([str(tmp_path)]) == 1
     assert "not a benchmark run directory" in capsys.readouterr().err
 
@@ -446,7 +445,9 @@ def test_ray_launcher_runs_smoke_jobs_on_a_local_instance(local_ray, tmp_path: P
     assert len(report.pd.read_csv(written["results_csv"])) == 2
 
 
-def test_ray_launcher_copies_results_back_without_a_shared_file_system(local_ray, tmp_path: Path, fakezoo: Path) -> None:  # type: ignore[no-untyped-def]
+def test_ray_launcher_copies_results_back_without_a_shared_file_system(
+    local_ray, tmp_path: Path, fakezoo: Path
+) -> None:  # type: ignore[no-untyped-def]
     from benchmark.launchers import RayLauncher
 
     jobs = expand_grid(["ppo"], ["CartPole-v1", "Fail-v0"], [0, 1], 300, 100, 2)

@@ -235,7 +235,7 @@ def test_paper_time_limit_never_lengthens_cartpole() -> None:
     env = PaperTimeLimit(gym.make("CartPole-v1"))
     assert env.spec is not None and env.spec.max_episode_steps == 500
     env.reset(seed=0)
-    for t in range(1, 1001):
+    for t in range(1, 1001):  # noqa: B007 (t is checked after the loop)
         env.unwrapped.state = np.zeros(4)  # keep the pole upright: only the time limit can end it
         _, _, terminated, truncated, _ = env.step(0)
         if terminated or truncated:

@@ -36,10 +36,23 @@ def assert_same_params(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None
 def test_defaults_are_the_papers_classic_column():
     model = StaQ("MlpPolicy", "CartPole-v1", _init_setup_model=False)
     expected = dict(
-        memory_size=300, policy_update_interval=5000, kl_weight=20.0, ent_weight_initial=2.0, ent_weight_final=0.4,
-        ent_decay_steps=500_000, reward_scale=10.0, epsilon=0.05, behavior="epsilon_softmax", target_agg="mean",
-        target_update_interval=200, weight_correction=True, target_estimate="sample", gamma=0.99, batch_size=256,
-        buffer_size=50_000, learning_rate=1e-4,
+        memory_size=300,
+        policy_update_interval=5000,
+        kl_weight=20.0,
+        ent_weight_initial=2.0,
+        ent_weight_final=0.4,
+        ent_decay_steps=500_000,
+        reward_scale=10.0,
+        epsilon=0.05,
+        behavior="epsilon_softmax",
+        target_agg="mean",
+        target_update_interval=200,
+        weight_correction=True,
+        target_estimate="sample",
+        gamma=0.99,
+        batch_size=256,
+        buffer_size=50_000,
+        learning_rate=1e-4,
     )
     for key, value in expected.items():
         assert getattr(model, key) == value, key
@@ -62,7 +75,15 @@ def test_entropy_schedule_is_linear_in_env_steps():
 
 @pytest.mark.parametrize("agg", ["mean", "min"])
 def test_expected_target_equals_hand_computation(agg):
-    model = StaQ("MlpPolicy", "CartPole-v1", target_agg=agg, target_estimate="expected", gamma=0.9, reward_scale=2.0, **{k: v for k, v in FAST.items()})
+    model = StaQ(
+        "MlpPolicy",
+        "CartPole-v1",
+        target_agg=agg,
+        target_estimate="expected",
+        gamma=0.9,
+        reward_scale=2.0,
+        **{k: v for k, v in FAST.items()},
+    )
     th.manual_seed(0)
     for name, t in model.q_net_targets.named_buffers():  # two different targets
         if name.startswith(("weight", "bias")):
@@ -77,7 +98,10 @@ def test_expected_target_equals_hand_computation(agg):
         q1, q2 = model.q_net_targets.q_values(next_obs)
     for i in range(3):
         pi = np.exp(xi[i].numpy()) / np.exp(xi[i].numpy()).sum()
-        q = [(float(q1[i, a]) + float(q2[i, a])) / 2 if agg == "mean" else min(float(q1[i, a]), float(q2[i, a])) for a in range(2)]
+        q = [
+            (float(q1[i, a]) + float(q2[i, a])) / 2 if agg == "mean" else min(float(q1[i, a]), float(q2[i, a]))
+            for a in range(2)
+        ]
         v = sum(pi[a] * (q[a] - tau * np.log(pi[a])) for a in range(2))
         expected = 2.0 * float(rewards[i]) + 0.9 * (1 - float(dones[i])) * v
         assert float(y[i]) == pytest.approx(expected, rel=1e-5)
@@ -173,7 +197,9 @@ def test_save_load_gives_same_predictions_and_same_continued_training(tmp_path):
 
 def test_sb3_callbacks_and_evaluation(tmp_path):
     env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
-    eval_cb = EvalCallback(make_vec_env("CartPole-v1", n_envs=1, seed=1), eval_freq=200, n_eval_episodes=2, log_path=str(tmp_path))
+    eval_cb = EvalCallback(
+        make_vec_env("CartPole-v1", n_envs=1, seed=1), eval_freq=200, n_eval_episodes=2, log_path=str(tmp_path)
+    )
     ckpt = CheckpointCallback(save_freq=200, save_path=str(tmp_path / "ckpt"), name_prefix="staq")
     model = StaQ("MlpPolicy", env, seed=0, tensorboard_log=str(tmp_path / "tb"), **FAST)
     model.learn(400, callback=[eval_cb, ckpt])
@@ -267,13 +293,23 @@ def test_loading_a_file_that_is_not_a_staq_model_raises(tmp_path):
 @pytest.mark.slow
 def test_short_cartpole_run_beats_the_uniform_policy():
     env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
-    model = StaQ("MlpPolicy", env, seed=0, policy_update_interval=1000, memory_size=50, ent_decay_steps=20_000, learning_starts=500)
+    model = StaQ(
+        "MlpPolicy",
+        env,
+        seed=0,
+        policy_update_interval=1000,
+        memory_size=50,
+        ent_decay_steps=20_000,
+        learning_starts=500,
+    )
     model.learn(25_000)
     mean, _ = evaluate_policy(model, make_vec_env("CartPole-v1", n_envs=1, seed=1), n_eval_episodes=10)
     assert mean > 150  # the uniform policy averages about 22
 
 
 def test_overlapped_acting_gives_the_same_run():
-    runs = [StaQ("MlpPolicy", "CartPole-v1", seed=5, overlap_acting=overlap, **FAST).learn(500) for overlap in (False, True)]
+    runs = [
+        StaQ("MlpPolicy", "CartPole-v1", seed=5, overlap_acting=overlap, **FAST).learn(500) for overlap in (False, True)
+    ]
     assert_same_params(params(runs[0]), params(runs[1]))
     assert th.equal(runs[0].replay_buffer.next_logits, runs[1].replay_buffer.next_logits)
