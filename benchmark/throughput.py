@@ -37,6 +37,7 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import get_device
 
 import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
 from staq_sb3 import StaQ
@@ -376,11 +377,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
-    device = th.device(
-        "cuda"
-        if args.device == "auto" and th.cuda.is_available()
-        else ("cpu" if args.device == "auto" else args.device)
-    )
+    device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
     sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])
     results: list[Result] = []

@@ -30,6 +30,7 @@ import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import get_device
 from torch import nn
 
 import staq_sb3  # noqa: F401  (registers the discretised MuJoCo ids)
@@ -113,11 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default=None, help="also write the markdown table here")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
-    device = th.device(
-        "cuda"
-        if args.device == "auto" and th.cuda.is_available()
-        else ("cpu" if args.device == "auto" else args.device)
-    )
+    device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     header = f"Timing on {machine_description(device, args.threads)}"
     print(header, flush=True)
     labels = [f"staq-M{m}" for m in args.memory_sizes] + list(args.algos)
