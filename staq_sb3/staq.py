@@ -189,6 +189,9 @@ class StaQ(OffPolicyAlgorithm):
         # worker thread; recomputed when None (not saved)
         self._last_logits: th.Tensor | Future | None = None
         self._executor: ThreadPoolExecutor | None = None
+        # Critic loss summed since the last log dump (a device tensor), and its number of terms
+        self._loss_sum: th.Tensor | None = None
+        self._loss_count = 0
         if _init_setup_model:
             self._setup_model()
 
@@ -333,14 +336,14 @@ class StaQ(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         tau = self.ent_weight
-        losses = []
+        loss_sum = th.zeros((), device=self.device)
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             with th.no_grad():
                 y = self._td_target(data.next_observations, data.next_logits, data.rewards, data.dones, tau)
             q = self.q_net(data.observations).gather(1, data.actions.long())
             loss = F.mse_loss(q, y)
-            losses.append(loss.item())
+            loss_sum += loss.detach()
             self.policy.optimizer.zero_grad()
             loss.backward()
             if self.max_grad_norm is not None:
@@ -350,7 +353,9 @@ class StaQ(OffPolicyAlgorithm):
             if self._n_updates % self.target_update_interval == 0:
                 self._update_targets()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/loss", float(np.mean(losses)) if losses else float("nan"))
+        # Accumulated on the device: read back once per log dump, not once per step (no GPU sync)
+        self._loss_sum = loss_sum if self._loss_sum is None else self._loss_sum + loss_sum
+        self._loss_count += gradient_steps
         if self.num_timesteps >= self._next_policy_update:
             self._policy_update()
 
@@ -426,6 +431,13 @@ class StaQ(OffPolicyAlgorithm):
         rows = np.random.randint(0, size, n), np.random.randint(0, n_envs, n)
         return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 
+    def dump_logs(self) -> None:
+        """SB3's ``dump_logs``, with ``train/loss`` the mean critic loss since the previous dump."""
+        if self._loss_sum is not None and self._loss_count > 0:
+            self.logger.record("train/loss", float(self._loss_sum) / self._loss_count)
+            self._loss_sum, self._loss_count = None, 0
+        super().dump_logs()
+
     def _setup_learn(
         self,
         total_timesteps: int,
@@ -466,7 +478,7 @@ class StaQ(OffPolicyAlgorithm):
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule"]
+        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule", "_loss_sum"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -478,8 +490,7 @@ class StaQ(OffPolicyAlgorithm):
         if isinstance(path, (str, pathlib.Path)):
             _check_staq_save_file(path)
         model = super().load(path, env=env, **kwargs)
-        model._last_logits = None
-        model._executor = None
+        model._last_logits, model._executor, model._loss_sum = None, None, None
         return model
 
 
