@@ -67,15 +67,13 @@ Sampler = Callable[["optuna.Trial", int, int, dict], dict[str, Any]]
 Converter = Callable[[dict[str, Any]], dict[str, Any]]
 
 
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 # Optuna samplers (signature of rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER) and converters
 # (rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER: trial.params -> constructor kwargs).
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 
 
-def sample_staq_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict
-) -> dict[str, Any]:
+def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """Sample StaQ's own knobs; the rest (gamma, buffer, batch, network, ...) comes from the yml.
 
     Paper values (App. H) are the centre of each range; log-uniform wherever the scale matters.
@@ -105,17 +103,11 @@ def sample_staq_params(
     params = {
         "learning_rate": trial.suggest_float("learning_rate", 3e-5, 1e-3, log=True),
         "kl_weight": trial.suggest_float("kl_weight", 1.0, 100.0, log=True),
-        "ent_weight_initial": trial.suggest_float(
-            "ent_weight_initial", 0.1, 5.0, log=True
-        ),
-        "ent_weight_final_ratio": trial.suggest_float(
-            "ent_weight_final_ratio", 0.05, 1.0, log=True
-        ),
+        "ent_weight_initial": trial.suggest_float("ent_weight_initial", 0.1, 5.0, log=True),
+        "ent_weight_final_ratio": trial.suggest_float("ent_weight_final_ratio", 0.05, 1.0, log=True),
         "epsilon": trial.suggest_float("epsilon", 0.005, 0.3, log=True),
         "memory_size": trial.suggest_int("memory_size", 1, 500, log=True),
-        "policy_update_interval": trial.suggest_int(
-            "policy_update_interval", 1000, 10000, log=True
-        ),
+        "policy_update_interval": trial.suggest_int("policy_update_interval", 1000, 10000, log=True),
         "reward_scale": trial.suggest_float("reward_scale", 0.3, 300.0, log=True),
     }
     hyperparams = convert_staq_params(params)
@@ -136,9 +128,7 @@ def convert_staq_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return hyperparams
 
 
-def sample_mdqn_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict
-) -> dict[str, Any]:
+def sample_mdqn_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """Sample MDQN: RL-Zoo's DQN search space plus the three Munchausen parameters.
 
     - ``temperature`` (tau) [0.003, 0.3] log: paper and Vieillard et al. (2020) 0.03.
@@ -150,9 +140,7 @@ def sample_mdqn_params(
     from rl_zoo3.hyperparams_opt import sample_dqn_params
 
     hyperparams = sample_dqn_params(trial, n_actions, n_envs, additional_args)
-    hyperparams["temperature"] = trial.suggest_float(
-        "temperature", 0.003, 0.3, log=True
-    )
+    hyperparams["temperature"] = trial.suggest_float("temperature", 0.003, 0.3, log=True)
     hyperparams["alpha"] = trial.suggest_float("alpha", 0.5, 1.0)
     hyperparams["l0"] = trial.suggest_float("l0", -4.0, -0.25)
     return hyperparams
@@ -166,9 +154,9 @@ def convert_mdqn_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return convert_offpolicy_params(sampled_params)
 
 
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 # What gets registered
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -190,12 +178,8 @@ class ZooAlgo:
 
 #: The algorithms added to RL-Zoo, by ``--algo`` name.
 ZOO_ALGOS: dict[str, ZooAlgo] = {
-    "staq": ZooAlgo(
-        "staq_sb3.staq:StaQ", sample_staq_params, convert_staq_params, "staq.yml"
-    ),
-    "mdqn": ZooAlgo(
-        "staq_sb3.mdqn:MDQN", sample_mdqn_params, convert_mdqn_params, "mdqn.yml"
-    ),
+    "staq": ZooAlgo("staq_sb3.staq:StaQ", sample_staq_params, convert_staq_params, "staq.yml"),
+    "mdqn": ZooAlgo("staq_sb3.mdqn:MDQN", sample_mdqn_params, convert_mdqn_params, "mdqn.yml"),
 }
 
 
@@ -213,10 +197,10 @@ def default_hyperparams_file(algo: str) -> str:
     return os.fspath(folder / name)  # type: ignore[call-overload]
 
 
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 # Patching rl_zoo3 (called by _staq_sb3_zoo_hook right after each module's code ran, or by
 # register()). Every patch is idempotent.
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 
 
 def _fail(strict: bool, message: str, exc: BaseException) -> None:
@@ -235,7 +219,7 @@ def _patch_utils(module: Any, strict: bool) -> None:
     for name, entry in ZOO_ALGOS.items():
         try:
             algo_class = _import_object(entry.algo_class)
-        except Exception as exc:  # noqa: BLE001 (reported by _fail)
+        except Exception as exc:
             _fail(
                 strict,
                 f"staq_sb3: --algo {name} is unavailable in RL-Zoo, importing {entry.algo_class} failed",
@@ -255,7 +239,7 @@ def _patch_utils(module: Any, strict: bool) -> None:
         from staq_sb3.envs import register_envs
 
         register_envs()
-    except Exception as exc:  # noqa: BLE001 (reported by _fail)
+    except Exception as exc:
         _fail(strict, "staq_sb3: registering the staq_sb3 environments failed", exc)
 
 
@@ -269,6 +253,7 @@ _WRAPPED_MARK = "__staq_sb3_default_config__"
 
 
 def _patch_exp_manager(module: Any, strict: bool) -> None:
+    """Default ``config`` of our algorithms: our yml, not ``rl_zoo3/hyperparams/<algo>.yml``."""
     manager = module.ExperimentManager
     original = manager.__init__
     if getattr(original, _WRAPPED_MARK, False):
@@ -280,9 +265,8 @@ def _patch_exp_manager(module: Any, strict: bool) -> None:
         bound = signature.bind(self, *args, **kwargs)
         algo = bound.arguments.get("algo")
         if not bound.arguments.get("config") and algo in ZOO_ALGOS:
-            bound.arguments["config"] = default_hyperparams_file(
-                algo
-            )  # as if --conf-file was given
+            # exactly as if --conf-file <our yml> had been given
+            bound.arguments["config"] = default_hyperparams_file(algo)
         original(*bound.args, **bound.kwargs)
 
     setattr(__init__, _WRAPPED_MARK, True)
@@ -335,9 +319,9 @@ def load_trial_hyperparams(
     return ZOO_ALGOS[algo].converter(trial.params)
 
 
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 # python -m staq_sb3.zoo <script> <rl_zoo3 args>
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------
 
 _SCRIPTS = {
     "train": "rl_zoo3.train:train",
@@ -369,6 +353,6 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     # Run the imported staq_sb3.zoo, not this __main__ copy, so there is one ZOO_ALGOS.
-    from staq_sb3.zoo import main as _main  # noqa: PLW0406
+    from staq_sb3.zoo import main as _main
 
     sys.exit(_main())
