@@ -20,7 +20,7 @@ from staq_sb3 import StaQ
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=30_000, help="environment steps of training")
+    parser.add_argument("--steps", type=int, default=20_000, help="environment steps of training")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     th.set_num_threads(1)
