@@ -353,7 +353,7 @@ class LocalLauncher:
             events.put(("started", job))
             try:
                 outcome = execute_job(job, run_dir, ctx, cancel)
-            except Exception as exc:  # noqa: BLE001 -- a bug or OS error in the runner: record it, don't hang
+            except Exception as exc:
                 outcome = Outcome(job, "failed", 0.0, None, f"runner error: {exc!r}")
             events.put(("finished", outcome))
             return outcome
@@ -517,7 +517,7 @@ class RayLauncher:
     def _collect(ray: Any, ref: Any, job: Job, run_dir: Path) -> Outcome:
         try:
             result = ray.get(ref)
-        except Exception as exc:  # noqa: BLE001 -- the task itself died (node lost, worker crash...)
+        except Exception as exc:
             return Outcome(job, "failed", 0.0, None, f"ray task failed: {type(exc).__name__}: {exc}")
         outcome = Outcome.from_dict(result["outcome"])
         if result["archive"] is not None:

@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_device
@@ -212,7 +213,7 @@ def dqn_model(device: th.device, n_envs: int = 1) -> DQN:
     )
 
 
-def learn_rate(model: StaQ | DQN, steps: int) -> float:
+def learn_rate(model: BaseAlgorithm, steps: int) -> float:
     """Environment steps per second of ``model.learn(steps)`` continuing a warm model."""
     sync = device_sync(model.device)
     sync()
@@ -292,23 +293,25 @@ def memory(root: str) -> list[Result]:
 
 
 # -- 5. GPU ------------------------------------------------------------------------------------
+def predict_rate(model: BaseAlgorithm, env_id: str, steps: int) -> float:
+    """Deterministic ``predict`` + ``env.step`` steps per second (batch 1), as in the paper's App. E."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    sync = device_sync(model.device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    sync()
+    return steps / (time.perf_counter() - start)
+
+
 def gpu_acting(device: th.device, steps: int) -> list[Result]:
     model = staq_model(300, device)
-    env = gym.make(ENV_ID)
-    obs, _ = env.reset(seed=0)
-
-    def run() -> float:
-        nonlocal obs
-        start = time.perf_counter()
-        for _ in range(steps):
-            action, _ = model.predict(obs, deterministic=True)
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                obs, _ = env.reset()
-        return steps / (time.perf_counter() - start)
-
-    run()
-    rate = statistics.median(run() for _ in range(3))
+    predict_rate(model, ENV_ID, steps // 4)  # warm-up
+    rate = statistics.median(predict_rate(model, ENV_ID, steps) for _ in range(3))
     return [
         Result(
             "deterministic acting steps/s, M=300, DiscreteHopper-v4",

@@ -20,11 +20,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import torch as th
 import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -34,7 +32,7 @@ from stable_baselines3.common.utils import get_device
 from torch import nn
 
 import staq_sb3  # noqa: F401  (registers the discretised MuJoCo ids)
-from benchmark.throughput import device_sync, machine_description
+from benchmark.throughput import learn_rate, machine_description, predict_rate
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams"
 ZOO_ONLY_KEYS = {"n_timesteps", "policy", "env_wrapper", "n_envs", "normalize", "frame_stack", "callback"}
@@ -80,27 +78,6 @@ def build(label: str, env_id: str, device: th.device) -> BaseAlgorithm:
     return model
 
 
-def train_rate(model: BaseAlgorithm, steps: int) -> float:
-    sync = device_sync(model.device)
-    sync()
-    start = time.perf_counter()
-    model.learn(steps, reset_num_timesteps=False)
-    sync()
-    return steps / (time.perf_counter() - start)
-
-
-def predict_rate(model: BaseAlgorithm, env_id: str, steps: int) -> float:
-    env = gym.make(env_id)
-    obs, _ = env.reset(seed=0)
-    start = time.perf_counter()
-    for _ in range(steps):
-        action, _ = model.predict(obs, deterministic=True)
-        obs, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return steps / (time.perf_counter() - start)
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "DiscreteHopper-v4"])
@@ -129,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
         infer: dict[str, list[float]] = {label: [] for label in labels}
         for _ in range(args.rounds):
             for label, model in models.items():
-                train[label].append(train_rate(model, args.train_steps))
+                train[label].append(learn_rate(model, args.train_steps))
                 infer[label].append(predict_rate(model, env_id, args.predict_steps))
         tr = {k: statistics.median(v) for k, v in train.items()}
         inf = {k: statistics.median(v) for k, v in infer.items()}
