@@ -227,6 +227,8 @@ def execute_job(
     :param cancel: set it to stop the job (the process group is killed, ``FAILED.json`` says "interrupted")
     :return: the outcome; a job already complete is not re-run and returns ``"done"`` with its recorded data
     """
+    # Absolute: the zoo command runs with the job directory as cwd, and its -f must not be relative to it
+    run_dir = Path(run_dir).resolve()
     directory = job_dir(run_dir, job)
     done_path = directory / DONE
     if done_path.is_file():

@@ -326,7 +326,7 @@ class MDQN(DQN):
         # Mean entropy (nats) of the target softmax policy pi̅(.|s_t) on the sampled batch
         self.logger.record("train/policy_entropy", np.mean(entropies))
 
-    def learn(  # noqa: PYI019 (SB3's convention; typing.Self needs Python 3.11)
+    def learn(
         self: SelfMDQN,
         total_timesteps: int,
         callback: MaybeCallback = None,

@@ -194,6 +194,19 @@ def test_resume_skips_finished_jobs(tmp_path: Path, fakezoo: Path) -> None:
     assert [m.stat().st_mtime_ns for m in markers] == mtimes
 
 
+def test_a_relative_out_directory_gets_the_results_where_the_report_looks(
+    tmp_path: Path, fakezoo: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Jobs run with their own directory as cwd: a relative --out must not be re-rooted there
+    monkeypatch.chdir(tmp_path)
+    assert bench_run.main(_fake_args(Path("relative-run"), ["CartPole-v1"])) == 0
+    markers = sorted((tmp_path / "relative-run" / "jobs").glob(f"**/{DONE}"))
+    assert len(markers) == 4
+    for marker in markers:
+        assert (marker.parent / json.loads(marker.read_text())["evaluations"]).is_file()
+        assert not (marker.parent / "relative-run").exists()
+
+
 def test_interrupted_job_is_rerun_and_never_reported_complete(tmp_path: Path, fakezoo: Path) -> None:
     out = tmp_path / "run"
     job = Job.make("ppo", "CartPole-v1", 0, 300, 100, 2)
