@@ -41,6 +41,8 @@ class LogitsReplayBuffer(ReplayBuffer):
     result of a forward pass running concurrently with a gradient step): the buffer waits for them
     only when that row is read.
 
+    With ``optimize_memory_usage=True`` SB3 cannot tell truncations from terminations
+    (``handle_timeout_termination=False``): truncated episodes are then treated as terminated.
     With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
     row are those of the observation normalised with the statistics of the moment it was computed.
     """
@@ -90,7 +92,9 @@ class LogitsReplayBuffer(ReplayBuffer):
 
     def __getstate__(self) -> dict[str, Any]:
         self.resolve_pending()
-        return self.__dict__.copy()
+        state = self.__dict__.copy()
+        state["_next_logits"] = self._next_logits.cpu()  # loadable without the device it was saved on
+        return state
 
     def size(self) -> int:
         return self.buffer_size if self.full else self.pos

@@ -184,7 +184,10 @@ class StaQ(OffPolicyAlgorithm):
         self.overlap_acting = overlap_acting
         # Iteration bookkeeping (saved with the model)
         self._n_policy_updates = 0
-        self._next_policy_update = policy_update_interval
+        # Iteration k runs from _iteration_start to _next_policy_update; iteration 0 ends
+        # policy_update_interval steps after learning starts (as many gradient steps as any other)
+        self._iteration_start = 0
+        self._next_policy_update = learning_starts + policy_update_interval
         # Logits of self._last_obs under the current policy, possibly still being computed by the
         # worker thread; recomputed when None (not saved)
         self._last_logits: th.Tensor | Future | None = None
@@ -225,10 +228,12 @@ class StaQ(OffPolicyAlgorithm):
     # -- schedules ---------------------------------------------------------------------------
     @property
     def scaled_ent_weight(self) -> float:
-        """``tau_bar``: linear from ``ent_weight_initial`` to ``ent_weight_final`` over ``ent_decay_steps`` steps."""
+        """``tau_bar_k`` of the current iteration k: linear from ``ent_weight_initial`` to
+        ``ent_weight_final`` over ``ent_decay_steps`` environment steps, taken at the step iteration k
+        started (so the critic's targets and the policy update of one iteration share one ``tau_k``)."""
         if self.ent_decay_steps == 0:
             return self.ent_weight_final
-        return self._ent_schedule(1.0 - min(self.num_timesteps / self.ent_decay_steps, 1.0))
+        return self._ent_schedule(1.0 - min(self._iteration_start / self.ent_decay_steps, 1.0))
 
     @property
     def ent_weight(self) -> float:
@@ -238,8 +243,10 @@ class StaQ(OffPolicyAlgorithm):
     # -- acting ------------------------------------------------------------------------------
     def _behavior_actions(self, xi: th.Tensor) -> np.ndarray:
         """Actions of the behaviour policy (SPEC Sec. 4) for logits ``xi`` ``(n, n_actions)``."""
-        if self.behavior == "epsilon_greedy":
+        if self.behavior == "epsilon_greedy" and len(self.actor) > 0:
             actions = xi.argmax(dim=1)
+        elif self.behavior == "epsilon_greedy":  # iteration 0: xi = 0 ties everywhere, the greedy set is A
+            actions = th.randint(int(self.action_space.n), (xi.shape[0],), device=xi.device)
         else:
             actions = th.multinomial(F.softmax(xi, dim=1), 1)[:, 0]
         actions_np = actions.cpu().numpy()
@@ -387,7 +394,7 @@ class StaQ(OffPolicyAlgorithm):
         if isinstance(self._last_logits, Future):
             self._last_logits.result()  # the worker thread must not read the stack while it changes
         self.replay_buffer.resolve_pending()
-        tau = self.ent_weight
+        tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
         update = policy_update(
             self.actor.weights,
             tau=tau,
@@ -408,6 +415,7 @@ class StaQ(OffPolicyAlgorithm):
         self.actor.apply_policy_update(update, self.q_net)
         self._last_logits = None
         self._n_policy_updates += 1
+        self._iteration_start = self.num_timesteps
         while self._next_policy_update <= self.num_timesteps:
             self._next_policy_update += self.policy_update_interval
 
@@ -420,7 +428,7 @@ class StaQ(OffPolicyAlgorithm):
         self.logger.record("train/policy_updates", self._n_policy_updates)
         self.logger.record("train/stack_size", len(self.actor))
         self.logger.record("train/tau", tau)
-        self.logger.record("train/scaled_ent_weight", self.scaled_ent_weight)
+        self.logger.record("train/scaled_ent_weight", tau_bar)
         self.logger.record("train/beta", beta)
         self.logger.record("train/policy_entropy", float(entropy))
         self.logger.record("train/kl", float(kl))
@@ -447,7 +455,9 @@ class StaQ(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> Any:
         if reset_num_timesteps:
-            self._next_policy_update = self.policy_update_interval  # iterations count from step 0 again
+            # iterations count from step 0 again
+            self._iteration_start = 0
+            self._next_policy_update = self.learning_starts + self.policy_update_interval
         self._last_logits = None  # the environment may be reset
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
@@ -460,14 +470,31 @@ class StaQ(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStaQ:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._join_acting()
+
+    def _join_acting(self) -> None:
+        """Wait for the worker thread's forward pass, so nothing reads the stack after ``learn()`` returns."""
+        if isinstance(self._last_logits, Future):
+            self._last_logits = self._last_logits.result()[0]
+        if self.replay_buffer is not None:
+            self.replay_buffer.resolve_pending()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The worker thread and its pending result cannot be pickled (copy.deepcopy, pickle.dumps)
+        self._join_acting()
+        state = self.__dict__.copy()
+        state["_executor"] = None
+        return state
 
     # -- saving ------------------------------------------------------------------------------
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
@@ -478,7 +505,8 @@ class StaQ(OffPolicyAlgorithm):
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule", "_loss_sum"]
+        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule"]
+        excluded += ["_loss_sum", "_loss_count"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

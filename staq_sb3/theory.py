@@ -63,7 +63,7 @@ class TabularMDP:
     def soft_q(self, pi: np.ndarray, tau: float) -> np.ndarray:
         """Exact entropy-regularised ``Q^pi`` ``(S, A)`` (SPEC Sec. 1) by solving the Bellman linear system."""
         S, A = self.R.shape
-        entropy_bonus = -tau * (pi * np.log(pi)).sum(axis=1)  # (S,)
+        entropy_bonus = -tau * (pi * np.log(np.maximum(pi, 1e-300))).sum(axis=1)  # (S,); 0 log 0 = 0
         # Q = R + gamma P (pi Q + bonus): (I - gamma P Pi) Q = R + gamma P bonus, with Pi[s', (s',a')] = pi(a'|s')
         P_flat = self.P.reshape(S * A, S)
         Pi = np.zeros((S, S * A))

@@ -65,12 +65,22 @@ def test_initial_critic_is_zero_and_policy_uniform():
     assert th.equal(model.policy.logits(obs), th.zeros(5, 2))
 
 
-def test_entropy_schedule_is_linear_in_env_steps():
+def test_entropy_schedule_is_linear_in_the_step_each_iteration_starts():
     model = StaQ("MlpPolicy", "CartPole-v1", ent_weight_initial=2.0, ent_weight_final=0.4, ent_decay_steps=1000)
     for t, tau_bar in [(0, 2.0), (500, 1.2), (1000, 0.4), (5000, 0.4)]:
-        model.num_timesteps = t
+        model._iteration_start = t
         assert model.scaled_ent_weight == pytest.approx(tau_bar)
         assert model.ent_weight == pytest.approx(entropy_weight(tau_bar, 2))
+
+
+def test_one_entropy_weight_per_iteration_and_iterations_start_with_learning():
+    model = StaQ("MlpPolicy", "CartPole-v1", seed=0, **FAST)
+    model.learn(FAST["learning_starts"] + FAST["policy_update_interval"] - 1)
+    assert model._n_policy_updates == 0 and model.ent_weight == pytest.approx(entropy_weight(2.0, 2))
+    model.learn(2, reset_num_timesteps=False)
+    # iteration 0 had policy_update_interval gradient steps; iteration 1's tau is taken where it started
+    assert model._n_policy_updates == 1 and model._iteration_start == model.num_timesteps - 1
+    assert model.scaled_ent_weight == pytest.approx(2.0 - 1.6 * model._iteration_start / FAST["ent_decay_steps"])
 
 
 @pytest.mark.parametrize("agg", ["mean", "min"])
@@ -170,7 +180,7 @@ def test_same_seed_same_run():
 def test_vec_env_with_four_envs_trains():
     env = make_vec_env("CartPole-v1", n_envs=4, seed=0)
     model = StaQ("MlpPolicy", env, seed=0, **FAST).learn(1200)
-    assert model.num_timesteps >= 1200 and model._n_policy_updates == 12
+    assert model.num_timesteps >= 1200 and model._n_policy_updates == 11  # at 150, 250, ..., 1150
     actions, _ = model.predict(env.reset(), deterministic=True)
     assert actions.shape == (4,)
 
@@ -181,6 +191,7 @@ def test_save_load_gives_same_predictions_and_same_continued_training(tmp_path):
     model.save_replay_buffer(tmp_path / "buffer")
     loaded = StaQ.load(tmp_path / "staq", env=gym.make("CartPole-v1"))
     loaded.load_replay_buffer(tmp_path / "buffer")
+    assert loaded._loss_count == 0 and loaded._loss_sum is None  # the loss average restarts after a load
     assert_same_params(params(model), params(loaded))
     assert len(loaded.actor) == len(model.actor) and loaded.actor.slot_order() == model.actor.slot_order()
     assert th.equal(loaded.replay_buffer.next_logits, model.replay_buffer.next_logits)
@@ -220,8 +231,27 @@ def test_predict_single_and_batched_observations():
     assert actions.shape == (3,)
 
 
+def test_greedy_behaviour_of_the_empty_stack_is_uniform():
+    model = StaQ("MlpPolicy", "CartPole-v1", epsilon=0.0, behavior="epsilon_greedy", **FAST)
+    actions = model._behavior_actions(th.zeros(400, 2))
+    assert 140 < (actions == 1).sum() < 260  # xi = 0: every action is greedy
+
+
+def test_model_pickles_and_forgets_the_worker_thread():
+    import copy
+    import pickle
+
+    model = StaQ("MlpPolicy", "CartPole-v1", seed=0, overlap_acting=True, **FAST).learn(200)
+    clone = copy.deepcopy(model)
+    assert clone._executor is None
+    obs = np.zeros((3, 4), np.float32)
+    np.testing.assert_array_equal(clone.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert pickle.loads(pickle.dumps(model.replay_buffer)).next_logits.device.type == "cpu"
+
+
 def test_epsilon_one_is_uniform_and_greedy_behaviour_is_argmax():
     model = StaQ("MlpPolicy", "CartPole-v1", epsilon=0.0, behavior="epsilon_greedy", **FAST)
+    model.actor.push(model.q_net)  # a non-empty stack
     xi = th.tensor([[0.0, 5.0]]).repeat(200, 1)
     assert (model._behavior_actions(xi) == 1).all()
     model.epsilon = 1.0

@@ -49,3 +49,10 @@ def test_vanilla_keeps_a_residual_error_that_shrinks_with_memory(mdp):
     # weight correction removes the residual at the same small memory
     corrected = tabular_epmd(mdp, tau=TAU, eta=ETA, memory_size=3, weight_correction=True, n_iterations=300)
     assert corrected.final_error < 1e-9
+
+
+def test_exact_evaluation_handles_deterministic_policies(mdp):
+    pi = np.zeros((6, 3))
+    pi[:, 0] = 1.0  # 0 log 0 = 0: no NaN
+    q = mdp.soft_q(pi, TAU)
+    assert np.isfinite(q).all()
