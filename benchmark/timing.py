@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-steps", type=int, default=2048, help="timed learn() steps per round")
     parser.add_argument("--predict-steps", type=int, default=2000, help="timed predict steps per round")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved repeats (median)")
+    parser.add_argument("--warmup-steps", type=int, default=2048 + 600, help="untimed learn() steps first")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--out", default=None, help="also write the markdown table here")
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
         models = {}
         for label in labels:
             model = build(label, env_id, device)
-            model.learn(2048 + 600)  # warm: past learning_starts / one on-policy rollout
+            model.learn(args.warmup_steps)  # warm: past learning_starts / one on-policy rollout
             models[label] = model
         train: dict[str, list[float]] = {label: [] for label in labels}
         infer: dict[str, list[float]] = {label: [] for label in labels}

@@ -1,0 +1,37 @@
+"""Smoke tests of benchmark.timing and benchmark.throughput (tiny budgets: they check the machinery, not speed)."""
+
+from pathlib import Path
+
+import torch as th
+
+from benchmark import throughput, timing
+
+
+def test_timing_table_has_every_algorithm_and_ratios(tmp_path: Path) -> None:
+    out = tmp_path / "timing.md"
+    timing.main(
+        ["--envs", "CartPole-v1", "--memory-sizes", "1", "4", "--algos", "dqn", "--train-steps", "64",
+         "--predict-steps", "50", "--rounds", "1", "--warmup-steps", "600", "--out", str(out)]
+    )  # fmt: skip
+    text = out.read_text()
+    assert "device cpu" in text
+    rows = [line for line in text.splitlines() if line.startswith("| staq-M") or line.startswith("| dqn")]
+    assert [row.split("|")[1].strip() for row in rows] == ["staq-M1", "staq-M4", "dqn"]
+    assert rows[0].split("|")[3].strip() == "1.00" and rows[2].split("|")[4].strip() == "1.00"
+
+
+def test_paper_config_reads_the_yml_entry() -> None:
+    config = timing.paper_config("staq", "DiscreteHopper-v4")
+    assert config["target_agg"] == "min" and config["reward_scale"] == 1.0 and "n_timesteps" not in config
+    assert config["policy_kwargs"]["net_arch"] == [256, 256]
+
+
+def test_throughput_sections_report_ratios() -> None:
+    cpu = th.device("cpu")
+    acting = throughput.acting_vs_bandwidth(cpu, repeats=2)
+    assert [r.name.split(",")[1].strip() for r in acting] == ["batch 1", "batch 8"]
+    assert all(r.measured > 0 and r.met in (True, False) for r in acting)
+    (update,) = throughput.policy_update_cost(cpu, repeats=1)
+    assert update.measured > 0 and "M=300" in update.detail
+    table = throughput.report(acting + [update], "header")
+    assert table.count("\n| ") == 4  # the column titles and 3 result rows
