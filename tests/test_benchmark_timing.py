@@ -33,5 +33,5 @@ def test_throughput_sections_report_ratios() -> None:
     assert all(r.measured > 0 and r.met in (True, False) for r in acting)
     (update,) = throughput.policy_update_cost(cpu, repeats=1)
     assert update.measured > 0 and "M=300" in update.detail
-    table = throughput.report(acting + [update], "header")
+    table = throughput.report([*acting, update], "header")
     assert table.count("\n| ") == 4  # the column titles and 3 result rows
