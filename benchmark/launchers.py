@@ -407,7 +407,9 @@ def _tar_dir(directory: Path) -> bytes:
     return buffer.getvalue()
 
 
-def _ray_execute(identity: dict[str, Any], run_dir: str, ctx: dict[str, Any], token: str, transfer: str) -> dict[str, Any]:
+def _ray_execute(
+    identity: dict[str, Any], run_dir: str, ctx: dict[str, Any], token: str, transfer: str
+) -> dict[str, Any]:
     """Body of the Ray task: run the job on this node, in place (shared file system) or in a temporary folder.
 
     :return: ``{"outcome": Outcome.to_dict(), "archive": tar.gz bytes of the job directory or None}``
@@ -540,4 +542,3 @@ def make_launcher(
     if kind == "ray":
         return RayLauncher(address=address, transfer=transfer, max_in_flight=n_jobs if explicit_jobs else None)
     raise ValueError(f"unknown launcher {kind!r}; use 'local' or 'ray'")
-

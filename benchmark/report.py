@@ -302,7 +302,13 @@ def final_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
 def oscillation_runs(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
     """One row per run: ``env, algo, seed, n_evals, oscillation``."""
     rows = [
-        {"env": env, "algo": label, "seed": r.job.seed, "n_evals": len(r.returns), "oscillation": oscillation(r.returns)}
+        {
+            "env": env,
+            "algo": label,
+            "seed": r.job.seed,
+            "n_evals": len(r.returns),
+            "oscillation": oscillation(r.returns),
+        }
         for (env, label), runs in groups.items()
         for r in runs
     ]
@@ -478,9 +484,7 @@ def write_stability(
         labels = list(env_groups)
         ncols = min(5, len(labels))
         nrows = math.ceil(len(labels) / ncols)
-        fig, axes = plt.subplots(
-            nrows, ncols, figsize=(3.6 * ncols, 3.0 * nrows + 0.4), sharey=True, squeeze=False
-        )
+        fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.0 * nrows + 0.4), sharey=True, squeeze=False)
         for ax in list(axes.flat)[len(labels) :]:
             ax.set_visible(False)
         for ax, label in zip(axes.flat, labels, strict=False):
@@ -505,9 +509,7 @@ def write_stability(
     return paths
 
 
-def write_ablation(
-    groups: dict[tuple[str, str], list[RunRecord]], table: pd.DataFrame, out: Path
-) -> list[Path]:
+def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.DataFrame, out: Path) -> list[Path]:
     """``ablation_memory/<env>.png``: final return vs M (left) and learning curves per M (right)."""
     import matplotlib.pyplot as plt
 

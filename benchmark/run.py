@@ -370,7 +370,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     n_jobs = args.jobs or default_n_jobs()
-    launcher = make_launcher(args.launcher, n_jobs, args.address, args.ray_transfer, explicit_jobs=args.jobs is not None)
+    launcher = make_launcher(
+        args.launcher, n_jobs, args.address, args.ray_transfer, explicit_jobs=args.jobs is not None
+    )
     _install_sigterm_handler()
     try:
         outcomes, complete = run_jobs(jobs, out, launcher, ctx, args.skip_failed, live=False if args.no_live else None)

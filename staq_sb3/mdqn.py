@@ -226,9 +226,7 @@ class MDQN(DQN):
         if env is not None:
             env = maybe_make_env(env, verbose)
             if not isinstance(env.action_space, spaces.Discrete):
-                raise ValueError(
-                    f"MDQN only supports Discrete action spaces, got action_space={env.action_space}"
-                )
+                raise ValueError(f"MDQN only supports Discrete action spaces, got action_space={env.action_space}")
 
         super().__init__(
             policy,

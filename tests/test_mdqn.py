@@ -223,8 +223,7 @@ def test_mdqn_cartpole_beats_random_policy():
     eval_env.reset(seed=123)
     mean_return, std_return = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
     print(
-        f"MDQN CartPole-v1: {mean_return:.1f} +/- {std_return:.1f} "
-        f"after {total_timesteps} steps in {train_time:.0f}s"
+        f"MDQN CartPole-v1: {mean_return:.1f} +/- {std_return:.1f} after {total_timesteps} steps in {train_time:.0f}s"
     )
     # A random policy scores about 22
     assert mean_return > 150
