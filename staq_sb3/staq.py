@@ -391,9 +391,7 @@ class StaQ(OffPolicyAlgorithm):
     @th.no_grad()
     def _policy_update(self) -> None:
         """End of iteration k: push the critic on the stack and update every cached logit (SPEC Sec. 2, 7)."""
-        if isinstance(self._last_logits, Future):
-            self._last_logits.result()  # the worker thread must not read the stack while it changes
-        self.replay_buffer.resolve_pending()
+        self._join_acting()  # the worker thread must not read the stack while it changes
         tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
         update = policy_update(
             self.actor.weights,
@@ -483,7 +481,8 @@ class StaQ(OffPolicyAlgorithm):
             self._join_acting()
 
     def _join_acting(self) -> None:
-        """Wait for the worker thread's forward pass, so nothing reads the stack after ``learn()`` returns."""
+        """Wait for the worker thread's forward pass (and store its pending logits), so that nothing reads the
+        stack while a policy update changes it, after ``learn()`` returns, or while the model is pickled."""
         if isinstance(self._last_logits, Future):
             self._last_logits = self._last_logits.result()[0]
         if self.replay_buffer is not None:
