@@ -13,7 +13,11 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from staq_sb3 import kernels
 from staq_sb3.epmd import PolicyUpdate
+
+LAYOUT_VERSION = 2
+"""Saved with the stack as the ``layout_version`` buffer. 2: ``weight_i`` is ``(slot, in, out)`` (``h @ W``)."""
 
 
 def linear_layers(q_net: nn.Module) -> list[nn.Linear]:
@@ -24,10 +28,11 @@ def linear_layers(q_net: nn.Module) -> list[nn.Linear]:
 class StackedQNet(nn.Module):
     """A ring buffer of up to ``capacity`` MLP Q-networks with scalar weights.
 
-    Layer ``i`` of every slot lives in ``weight_i`` of shape ``(capacity, out_i, in_i)`` (the layout of
-    ``nn.Linear.weight``: each slot's matrix is contiguous, the first layer of all slots is one
-    ``(capacity * out_0, in_0)`` matrix) and ``bias_i`` of shape ``(capacity, out_i)``. The slot weights ``w_j``, the write position and the
-    count are buffers too: ``state_dict()`` holds the whole stack and ``.to(device)`` moves it.
+    Layer ``i`` of every slot lives in ``weight_i`` of shape ``(capacity, in_i, out_i)`` (layer output
+    ``h @ W + b``: the transpose of ``nn.Linear.weight``, each slot's matrix contiguous, the layout the
+    acting kernel streams) and ``bias_i`` of shape ``(capacity, out_i)``. The slot weights ``w_j``, the
+    write position and the count are buffers too: ``state_dict()`` holds the whole stack (with a
+    ``layout_version``, so a file of another layout fails to load) and ``.to(device)`` moves it.
 
     :param n_inputs: size of the (flattened) input.
     :param n_actions: number of actions (output size).
@@ -37,7 +42,7 @@ class StackedQNet(nn.Module):
     """
 
     small_batch = 16
-    """Batches up to this size take the matrix-vector kernel (acting); larger ones the nn.Linear one."""
+    """Batches up to this size take the native acting kernel on CPU (:mod:`staq_sb3.kernels`)."""
 
     def __init__(
         self,
@@ -58,18 +63,22 @@ class StackedQNet(nn.Module):
         sizes = [n_inputs, *self.net_arch, n_actions]
         self.n_layers = len(sizes) - 1
         for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
-            self.register_buffer(f"weight_{i}", th.zeros(capacity, n_out, n_in))
+            self.register_buffer(f"weight_{i}", th.zeros(capacity, n_in, n_out))
             self.register_buffer(f"bias_{i}", th.zeros(capacity, n_out))
         self.register_buffer("slot_weights", th.zeros(capacity))
         self.register_buffer("pos", th.zeros((), dtype=th.long))  # next slot to write
         self.register_buffer("count", th.zeros((), dtype=th.long))  # networks stored
+        self.register_buffer("layout_version", th.tensor(LAYOUT_VERSION))
         # Python mirrors of pos/count, so that no step of acting reads a device scalar
         self._pos = 0
         self._count = 0
 
     # -- ring bookkeeping ------------------------------------------------------------------
-    def _load_from_state_dict(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
-        super()._load_from_state_dict(*args, **kwargs)
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        version = state_dict.get(prefix + "layout_version")
+        if version is not None and int(version) != LAYOUT_VERSION:
+            raise ValueError(f"stacked Q-network saved with layout_version {int(version)}, this code reads {LAYOUT_VERSION}")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._pos = int(self.pos)
         self._count = int(self.count)
 
@@ -115,11 +124,11 @@ class StackedQNet(nn.Module):
         slot = self._pos
         for i, lin in enumerate(layers):
             w, b = self.layer(i)
-            if lin.weight.shape != w.shape[1:]:
+            if lin.weight.shape != w.shape[2:0:-1]:
                 raise ValueError(
-                    f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[1:])}"
+                    f"layer {i} of q_net has shape {tuple(lin.weight.shape)}, expected {tuple(w.shape[2:0:-1])}"
                 )
-            w[slot].copy_(lin.weight)
+            w[slot].copy_(lin.weight.T)
             b[slot].copy_(lin.bias)
         self.slot_weights[slot] = weight
         self._pos = (slot + 1) % self.capacity
@@ -143,26 +152,21 @@ class StackedQNet(nn.Module):
     def _hidden(self, x: th.Tensor, slots: slice) -> th.Tensor:
         """Run the networks of ``slots`` on ``x`` ``(batch, n_inputs)``; returns ``(n_slots, batch, n_actions)``.
 
-        The first layer sees the same input in every slot: one ``(batch, in) x (in, n_slots * out)``
-        product. Later layers are batched products ``W_j h_j^T`` (for a small batch, one streaming
-        matrix-vector pass over each slot's weights: acting is memory-bandwidth bound).
+        Every layer is a batched product ``h_j @ W_j + b_j`` (the first one broadcasts the shared input).
+        On CPU, batches up to :attr:`small_batch` take the native kernel, which streams each slot's
+        weights once (acting is memory-bandwidth bound); elsewhere ``torch.baddbmm``.
         """
-        x = x.flatten(1)
-        w, b = self.layer(0)
-        w, b = w[slots], b[slots]
-        n_slots, n_out, n_in = w.shape
-        h = F.linear(x, w.reshape(n_slots * n_out, n_in)).view(-1, n_slots, n_out).transpose(0, 1)
-        h = (h + b.unsqueeze(1)).contiguous()  # (n_slots, batch, out)
-        small_batch = x.shape[0] <= self.small_batch
-        for i in range(1, self.n_layers):
-            h = self.activation(h)
+        h = x.flatten(1).unsqueeze(0)  # (1, batch, in): broadcast over the slots
+        native = x.shape[0] <= self.small_batch and x.device.type == "cpu"
+        for i in range(self.n_layers):
+            if i > 0:
+                h = self.activation(h)
             w, b = self.layer(i)
             w, b = w[slots], b[slots]
-            if small_batch:
-                # W_j h_j^T: one streaming pass over each slot's weights (h read through a transposed view)
-                h = th.baddbmm(b.unsqueeze(2), w, h.transpose(1, 2)).transpose(1, 2).contiguous()
+            if native and kernels.supports(h, w):
+                h = kernels.stack_linear(h.expand(w.shape[0], -1, -1), w, b)
             else:
-                h = th.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))  # h_j W_j^T, as nn.Linear
+                h = th.baddbmm(b.unsqueeze(1), h.expand(w.shape[0], -1, -1), w)
         return h
 
     def q_values(self, x: th.Tensor) -> th.Tensor:

@@ -120,3 +120,25 @@ def test_stack_memory_is_its_raw_weight_bytes():
     raw = 10 * 4 * (11 * 256 + 256 + 256 * 256 + 256 + 256 * 7 + 7)
     stored = sum(t.numel() * t.element_size() for t in stack.buffers())
     assert raw <= stored <= 1.01 * raw
+
+
+def test_state_dict_of_another_layout_fails_to_load():
+    """A file without the layout version (session-1 nn.Linear layout) or with another one is refused."""
+    stack = StackedQNet(N_IN, N_ACT, ARCH, capacity=2)
+    state = stack.state_dict()
+    old = {k: v for k, v in state.items() if k != "layout_version"}
+    with pytest.raises(RuntimeError, match="layout_version"):
+        StackedQNet(N_IN, N_ACT, ARCH, capacity=2).load_state_dict(old)
+    state["layout_version"] = th.tensor(1)
+    with pytest.raises(ValueError, match="layout_version 1"):
+        StackedQNet(N_IN, N_ACT, ARCH, capacity=2).load_state_dict(state)
+
+
+def test_weights_are_stored_input_major():
+    """``weight_i[slot]`` is the pushed layer's ``nn.Linear.weight`` transposed: ``(in, out)``."""
+    stack = StackedQNet(N_IN, N_ACT, ARCH, capacity=2)
+    net = make_mlp(3)
+    slot = stack.push(net)
+    for i, lin in enumerate(m for m in net if isinstance(m, nn.Linear)):
+        w, b = stack.layer(i)
+        assert th.equal(w[slot], lin.weight.T) and th.equal(b[slot], lin.bias)

@@ -1,0 +1,106 @@
+import subprocess
+import sys
+
+import pytest
+import torch as th
+from torch import nn
+
+from staq_sb3 import kernels
+from staq_sb3.stacked import StackedQNet
+
+needs_kernel = pytest.mark.skipif(kernels.load() is None, reason="no native kernel on this machine (no compiler or ISA)")
+
+
+def reference(h: th.Tensor, w: th.Tensor, b: th.Tensor) -> th.Tensor:
+    """``b + h @ w`` per slot in float64."""
+    return (th.einsum("mbi,mio->mbo", h.double(), w.double()) + b.double().unsqueeze(1)).float()
+
+
+@needs_kernel
+@pytest.mark.parametrize("batch", [1, 2, 3, 5, 7, 8, 9, 11, 15, 16])
+@pytest.mark.parametrize(("n_in", "n_out"), [(11, 256), (256, 256), (37, 48), (64, 16), (256, 7), (5, 3), (20, 45)])
+def test_stack_linear_matches_float64_reference(batch, n_in, n_out):
+    """Every path (8/4/2/1 rows; wide, 1-vector and masked tail outputs) is exact to fp32 rounding."""
+    th.manual_seed(batch * 1000 + n_in)
+    n_slots = 5
+    h, w, b = th.randn(n_slots, batch, n_in), th.randn(n_slots, n_in, n_out) / n_in**0.5, th.randn(n_slots, n_out)
+    out = kernels.stack_linear(h, w, b)
+    assert out.shape == (n_slots, batch, n_out)
+    ref = reference(h, w, b)
+    assert th.allclose(out, ref, rtol=1e-5, atol=1e-5 * n_in**0.5)
+    # and to the torch fallback the stack would otherwise use
+    assert th.allclose(out, th.baddbmm(b.unsqueeze(1), h, w), rtol=1e-5, atol=1e-5)
+
+
+@needs_kernel
+def test_stack_linear_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="shapes"):
+        kernels.stack_linear(th.randn(2, 3, 8), th.randn(2, 9, 16), th.randn(2, 16))
+
+
+def test_supports_only_cpu_fp32_without_grad():
+    h, w = th.randn(2, 3, 8), th.randn(2, 8, 7)
+    expected = kernels.load() is not None
+    assert kernels.supports(h, w) == expected
+    assert not kernels.supports(h.double(), w.double())
+    assert not kernels.supports(h.requires_grad_(), w)
+
+
+def make_mlp(seed: int, n_in: int, arch: list[int], n_act: int) -> nn.Sequential:
+    th.manual_seed(seed)
+    sizes = [n_in, *arch]
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(sizes[-1], n_act))
+
+
+@pytest.mark.parametrize("batch", [1, 8, 16, 17, 64])
+def test_stack_on_both_paths_equals_the_pushed_networks(batch):
+    """Small batches (native kernel where available) and large ones (torch) give each network's Q."""
+    stack = StackedQNet(11, 7, [64, 32], capacity=4)
+    nets = [make_mlp(i, 11, [64, 32], 7) for i in range(6)]  # wraps around
+    for net in nets:
+        stack.push(net, weight=0.5)
+    x = th.randn(batch, 11)
+    q = stack.q_values(x)
+    for j, net in enumerate(nets[-4:]):
+        assert th.allclose(q[j], net(x), atol=1e-5)
+    assert th.allclose(stack(x), 0.5 * sum(net(x) for net in nets[-4:]), atol=1e-5)
+
+
+def test_fallback_without_compiler_warns_and_matches(tmp_path):
+    """With no usable compiler the kernel is unavailable (one warning) and the stack still works."""
+    code = (
+        "import warnings, torch as th\n"
+        "from staq_sb3 import kernels\n"
+        "from staq_sb3.stacked import StackedQNet\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    assert kernels.load() is None\n"
+        "assert kernels.vector_isa() is None or any('unavailable' in str(w.message) for w in caught), caught\n"
+        "stack = StackedQNet(3, 2, [32], capacity=2)\n"
+        "print(stack(th.randn(4, 3)).shape)\n"
+    )
+    env = {"CC": "/bin/false", "STAQ_SB3_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "torch.Size([4, 2])" in proc.stdout
+
+
+def test_disabled_by_environment_variable():
+    code = "from staq_sb3 import kernels; print(kernels.load())"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={"STAQ_SB3_NATIVE": "0", "PATH": "/usr/bin:/bin"}
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "None"
+
+
+@needs_kernel
+def test_compile_is_cached_by_source_and_flags(tmp_path):
+    isa = kernels.load().isa
+    first = kernels.compile_kernel(isa, tmp_path)
+    mtime = first.stat().st_mtime_ns
+    assert kernels.compile_kernel(isa, tmp_path) == first and first.stat().st_mtime_ns == mtime
+    assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no temporary file left behind
