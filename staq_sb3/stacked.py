@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 
 import torch as th
-import torch.nn.functional as F
 from torch import nn
 
 from staq_sb3 import kernels
@@ -77,7 +76,9 @@ class StackedQNet(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         version = state_dict.get(prefix + "layout_version")
         if version is not None and int(version) != LAYOUT_VERSION:
-            raise ValueError(f"stacked Q-network saved with layout_version {int(version)}, this code reads {LAYOUT_VERSION}")
+            raise ValueError(
+                f"stacked Q-network saved with layout_version {int(version)}, this code reads {LAYOUT_VERSION}"
+            )
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._pos = int(self.pos)
         self._count = int(self.count)

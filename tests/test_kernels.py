@@ -1,3 +1,4 @@
+import itertools
 import subprocess
 import sys
 
@@ -8,7 +9,9 @@ from torch import nn
 from staq_sb3 import kernels
 from staq_sb3.stacked import StackedQNet
 
-needs_kernel = pytest.mark.skipif(kernels.load() is None, reason="no native kernel on this machine (no compiler or ISA)")
+needs_kernel = pytest.mark.skipif(
+    kernels.load() is None, reason="no native kernel on this machine (no compiler or ISA)"
+)
 
 
 def reference(h: th.Tensor, w: th.Tensor, b: th.Tensor) -> th.Tensor:
@@ -50,7 +53,7 @@ def make_mlp(seed: int, n_in: int, arch: list[int], n_act: int) -> nn.Sequential
     th.manual_seed(seed)
     sizes = [n_in, *arch]
     layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
+    for a, b in itertools.pairwise(sizes):
         layers += [nn.Linear(a, b), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(sizes[-1], n_act))
 
@@ -91,7 +94,10 @@ def test_fallback_without_compiler_warns_and_matches(tmp_path):
 def test_disabled_by_environment_variable():
     code = "from staq_sb3 import kernels; print(kernels.load())"
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env={"STAQ_SB3_NATIVE": "0", "PATH": "/usr/bin:/bin"}
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={"STAQ_SB3_NATIVE": "0", "PATH": "/usr/bin:/bin"},
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "None"

@@ -131,7 +131,9 @@ def stack_linear(h: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
     n_slots, batch, n_in = h.shape
     n_out = weight.shape[2]
     if weight.shape != (n_slots, n_in, n_out) or bias.shape != (n_slots, n_out):
-        raise ValueError(f"shapes do not match: h {tuple(h.shape)}, weight {tuple(weight.shape)}, bias {tuple(bias.shape)}")
+        raise ValueError(
+            f"shapes do not match: h {tuple(h.shape)}, weight {tuple(weight.shape)}, bias {tuple(bias.shape)}"
+        )
     out = h.new_empty(n_slots, batch, n_out)
     rc = kernel.fn(
         n_slots, batch, n_out, n_in, weight.data_ptr(), bias.data_ptr(), h.data_ptr(), out.data_ptr(), PREFETCH_AHEAD
