@@ -41,7 +41,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_device
 
 import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
-from staq_sb3 import StaQ
+from staq_sb3 import StaQ, kernels
 from staq_sb3.stacked import StackedQNet
 
 ENV_ID = "DiscreteHopper-v4"
@@ -114,21 +114,30 @@ def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
     with th.no_grad():
         for batch in (1, 8):
             x = th.randn(batch, OBS_DIM, device=device)
+
+            def forward_torch() -> float:
+                with kernels.native(False):
+                    return median_time(lambda: stack(x), repeats, sync)
+
             times = interleaved(
                 {
                     "forward": lambda: median_time(lambda: stack(x), repeats, sync),
+                    "forward_torch": forward_torch,
                     "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
                 },
                 rounds=3,
             )
             ratio = times["forward"] / times["read"]
+            kernel = kernels.load() if device.type == "cpu" else None
+            path = f"native {kernel.isa} kernel" if kernel is not None else "torch"
             results.append(
                 Result(
                     f"acting forward, batch {batch}, M=300 / bandwidth floor",
                     ratio,
                     1.5,
                     "<=",
-                    f"forward {times['forward'] * 1e3:.2f} ms, reading {n_bytes / 1e6:.0f} MB {times['read'] * 1e3:.2f} ms "
+                    f"forward ({path}) {times['forward'] * 1e3:.2f} ms, torch.baddbmm path "
+                    f"{times['forward_torch'] * 1e3:.2f} ms; reading {n_bytes / 1e6:.0f} MB {times['read'] * 1e3:.2f} ms "
                     f"({n_bytes / times['read'] / 1e9:.1f} GB/s)",
                 )
             )

@@ -110,3 +110,13 @@ def test_compile_is_cached_by_source_and_flags(tmp_path):
     mtime = first.stat().st_mtime_ns
     assert kernels.compile_kernel(isa, tmp_path) == first and first.stat().st_mtime_ns == mtime
     assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no temporary file left behind
+
+
+def test_native_switch_restores_the_previous_state():
+    h, w = th.randn(2, 3, 8), th.randn(2, 8, 16)
+    before = kernels.supports(h, w)
+    with kernels.native(False):
+        assert not kernels.supports(h, w)
+        with kernels.native(True):
+            assert kernels.supports(h, w) == (kernels.load() is not None)
+    assert kernels.supports(h, w) == before

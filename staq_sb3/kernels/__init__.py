@@ -15,6 +15,7 @@ bound the difference).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -24,6 +25,7 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch as th
@@ -109,11 +111,25 @@ def load() -> _Kernel | None:
         return None
 
 
+_enabled = True
+
+
+@contextlib.contextmanager
+def native(enabled: bool) -> Iterator[None]:
+    """Turn the kernel on or off inside a ``with`` block (benchmarks time both paths side by side)."""
+    global _enabled
+    previous, _enabled = _enabled, enabled
+    try:
+        yield
+    finally:
+        _enabled = previous
+
+
 def supports(h: th.Tensor, weight: th.Tensor) -> bool:
     """Whether :func:`stack_linear` can run ``h @ weight`` (a kernel is loaded; CPU fp32 tensors, no grad)."""
-    kernel = load()
     return (
-        kernel is not None
+        _enabled
+        and load() is not None
         and h.device.type == "cpu"
         and h.dtype == weight.dtype == th.float32
         and not (h.requires_grad or weight.requires_grad)
