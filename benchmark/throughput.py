@@ -389,6 +389,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
+    # each make_vec_env of DiscreteHopper-v4 (the paper's env version) repeats gymnasium's v5 notice
+    warnings.filterwarnings("ignore", message=".*DiscreteHopper-v4 is out of date", category=DeprecationWarning)
     device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
     sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])

@@ -286,11 +286,17 @@ class StaQ(OffPolicyAlgorithm):
         They differ only for the envs in ``ended``: after a reset, ``new_obs`` is the next episode's
         first observation, and the stored next state is the final observation ``terminal``.
         """
-        logits = self._logits_of(new_obs)
         if not ended:
+            logits = self._logits_of(new_obs)
             return logits, logits
+        if isinstance(new_obs, np.ndarray) and isinstance(terminal, np.ndarray):
+            # one pass over the stack for both (acting reads every slot's weights once per pass)
+            both = self._logits_of(np.concatenate([new_obs, terminal]))
+            logits, final = both[: len(new_obs)], both[len(new_obs) :]
+        else:  # dict observations
+            logits, final = self._logits_of(new_obs), self._logits_of(terminal)  # type: ignore[arg-type]
         stored = logits.clone()
-        stored[ended] = self._logits_of(terminal)  # type: ignore[arg-type]
+        stored[ended] = final
         return logits, stored
 
     def _use_overlap(self) -> bool:

@@ -343,3 +343,23 @@ def test_overlapped_acting_gives_the_same_run():
     ]
     assert_same_params(params(runs[0]), params(runs[1]))
     assert th.equal(runs[0].replay_buffer.next_logits, runs[1].replay_buffer.next_logits)
+
+
+def test_next_state_logits_act_on_the_reset_and_store_the_final_observation():
+    """After a reset, the next action uses xi(new episode's obs); the stored row uses xi(final obs)."""
+    env = make_vec_env("CartPole-v1", n_envs=4, seed=0)
+    model = StaQ("MlpPolicy", env, seed=0, **FAST)
+    for seed in range(3):
+        th.manual_seed(seed)
+        for p in model.q_net.parameters():
+            th.nn.init.normal_(p)
+        model.actor.push(model.q_net, 0.3)
+    new_obs = np.random.default_rng(0).normal(size=(4, 4)).astype(np.float32)
+    terminal = np.random.default_rng(1).normal(size=(2, 4)).astype(np.float32)
+    acting, stored = model._next_state_logits(new_obs, terminal, [1, 3])
+    with th.no_grad():
+        direct_new = model.policy.logits(th.as_tensor(new_obs))
+        direct_final = model.policy.logits(th.as_tensor(terminal))
+    assert th.allclose(acting, direct_new, atol=1e-5)
+    assert th.allclose(stored[[0, 2]], direct_new[[0, 2]], atol=1e-5)
+    assert th.allclose(stored[[1, 3]], direct_final, atol=1e-5)
