@@ -158,16 +158,17 @@ class StackedQNet(nn.Module):
         weights once (acting is memory-bandwidth bound); elsewhere ``torch.baddbmm``.
         """
         h = x.flatten(1).unsqueeze(0)  # (1, batch, in): broadcast over the slots
-        native = x.shape[0] <= self.small_batch and x.device.type == "cpu"
+        small_batch = x.shape[0] <= self.small_batch
         for i in range(self.n_layers):
             if i > 0:
                 h = self.activation(h)
             w, b = self.layer(i)
             w, b = w[slots], b[slots]
-            if native and kernels.supports(h, w):
-                h = kernels.stack_linear(h.expand(w.shape[0], -1, -1), w, b)
+            h = h.expand(w.shape[0], -1, -1)
+            if small_batch and kernels.supports(h, w):
+                h = kernels.stack_linear(h, w, b)
             else:
-                h = th.baddbmm(b.unsqueeze(1), h.expand(w.shape[0], -1, -1), w)
+                h = th.baddbmm(b.unsqueeze(1), h, w)
         return h
 
     def q_values(self, x: th.Tensor) -> th.Tensor:

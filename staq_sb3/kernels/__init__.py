@@ -8,8 +8,8 @@ CPU's vector extension (AVX-512 or AVX2, as reported by ``torch.backends.cpu.get
 cached under ``$STAQ_SB3_CACHE`` (default ``~/.cache/staq_sb3``) and called through ``ctypes``,
 which releases the GIL, so StaQ's acting worker thread runs it beside the gradient step.
 
-Without a compiler, on another architecture, or with ``STAQ_SB3_NATIVE=0``, :func:`stack_linear`
-returns None and the caller uses ``torch.baddbmm``: results agree to float32 rounding (the tests
+Without a compiler, on another architecture, or with ``STAQ_SB3_NATIVE=0``, :func:`load` returns
+None, :func:`supports` is False and the caller uses ``torch.baddbmm``: results agree to float32 rounding (the tests
 bound the difference).
 """
 
@@ -37,17 +37,13 @@ FLAGS = {"AVX512": ["-mavx512f", "-mfma", "-DSTAQ_AVX512"], "AVX2": ["-mavx2", "
 
 
 class _Kernel:
-    """The compiled library: ``vec_width`` floats per vector, ``__call__`` = ``staq_stack_linear``."""
+    """The compiled library for ``isa``; ``fn`` is its ``staq_stack_linear``."""
 
     def __init__(self, path: Path, isa: str) -> None:
-        self.lib = ctypes.CDLL(str(path))
         self.isa = isa
-        self.path = path
-        fn = self.lib.staq_stack_linear
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_long]
-        self.fn = fn
-        self.vec_width = int(self.lib.staq_vec_width())
+        self.fn = ctypes.CDLL(str(path)).staq_stack_linear
+        self.fn.restype = ctypes.c_int
+        self.fn.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_long]
 
 
 def vector_isa() -> str | None:

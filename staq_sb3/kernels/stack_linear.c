@@ -4,8 +4,9 @@
  *
  * Acting reads every slot's weights once per step, so it is memory-bandwidth bound: this kernel
  * streams each slot's (I, O) matrix once, keeps a register block of (rows x outputs) accumulators
- * (broadcast h[b, i], FMA with a row of w), and prefetches the *next* slot into L2 while it computes
- * this one, spreading the prefetches evenly over the slot's inner iterations. Single-threaded;
+ * (broadcast h[b, i], FMA with a row of w), and prefetches into L2 the weights `ahead` floats in front
+ * of the slot it computes (the default, 64K floats, is one 256x256 slot), spreading one slot's worth of
+ * prefetches evenly over each slot's inner iterations. Single-threaded;
  * compiled at run time by staq_sb3/kernels/__init__.py with -DSTAQ_AVX512 or -DSTAQ_AVX2.
  * Any sizes (the last O % VEC_WIDTH outputs use masked loads). fp32, C-contiguous.
  */
@@ -39,7 +40,10 @@ typedef __m256i vmask;
 #endif
 #define LINE 16 /* floats per 64-byte cache line */
 
-int staq_vec_width(void) { return VW; }
+/* Issue the next n_pf prefetches (into L2) of the software-prefetch stream `*pf`. */
+static inline __attribute__((always_inline)) void prefetch_step(const float** pf, const float* pf_end, int n_pf) {
+  for (int k = 0; k < n_pf && *pf < pf_end; k++, *pf += LINE) _mm_prefetch((const char*)*pf, _MM_HINT_T1);
+}
 
 /* A register block: NB batch rows x NV vectors of outputs, over all I inputs. */
 #define BLOCK(NB, NV)                                                                              \
@@ -55,8 +59,7 @@ int staq_vec_width(void) { return VW; }
       const float* wi = w + (size_t)i * O;                                                         \
       vec x[NV];                                                                                   \
       _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) x[v] = VLOAD(wi + v * VW);             \
-      for (int k = 0; k < n_pf && *pf < pf_end; k++, *pf += LINE)                                  \
-        _mm_prefetch((const char*)*pf, _MM_HINT_T1);                                               \
+      prefetch_step(pf, pf_end, n_pf);                                                             \
       _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) {                                      \
         vec hr = VSET1(h[(size_t)r * I + i]);                                                      \
         _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) acc[r][v] = VFMA(x[v], hr, acc[r][v]); \
@@ -81,8 +84,7 @@ BLOCK(8, 1) BLOCK(4, 1) BLOCK(2, 1) BLOCK(1, 1)
     _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) acc[r] = b;                              \
     for (int i = 0; i < I; i++) {                                                                  \
       vec x = VLOADM(w + (size_t)i * O, mask);                                                     \
-      for (int k = 0; k < n_pf && *pf < pf_end; k++, *pf += LINE)                                  \
-        _mm_prefetch((const char*)*pf, _MM_HINT_T1);                                               \
+      prefetch_step(pf, pf_end, n_pf);                                                             \
       _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++)                                        \
         acc[r] = VFMA(x, VSET1(h[(size_t)r * I + i]), acc[r]);                                      \
     }                                                                                              \
