@@ -155,20 +155,20 @@ class StackedQNet(nn.Module):
 
         Every layer is a batched product ``h_j @ W_j + b_j`` (the first one broadcasts the shared input).
         On CPU, batches up to :attr:`small_batch` take the native kernel, which streams each slot's
-        weights once (acting is memory-bandwidth bound); elsewhere ``torch.baddbmm``.
+        weights once (acting is memory-bandwidth bound): with ReLU, all layers in one call, else one
+        call per layer; elsewhere ``torch.baddbmm``.
         """
-        h = x.flatten(1).unsqueeze(0)  # (1, batch, in): broadcast over the slots
-        small_batch = x.shape[0] <= self.small_batch
-        for i in range(self.n_layers):
+        layers = [(w[slots], b[slots]) for w, b in map(self.layer, range(self.n_layers))]
+        h = x.flatten(1)
+        native = h.shape[0] <= self.small_batch and kernels.supports(h, *(w for w, _ in layers))
+        if native and isinstance(self.activation, nn.ReLU):
+            return kernels.stack_mlp(h, layers, relu=True)
+        h = h.unsqueeze(0)  # (1, batch, in): broadcast over the slots
+        for i, (w, b) in enumerate(layers):
             if i > 0:
                 h = self.activation(h)
-            w, b = self.layer(i)
-            w, b = w[slots], b[slots]
             h = h.expand(w.shape[0], -1, -1)
-            if small_batch and kernels.supports(h, w):
-                h = kernels.stack_linear(h, w, b)
-            else:
-                h = th.baddbmm(b.unsqueeze(1), h, w)
+            h = kernels.stack_linear(h, w, b) if native else th.baddbmm(b.unsqueeze(1), h, w)
         return h
 
     def q_values(self, x: th.Tensor) -> th.Tensor:

@@ -259,7 +259,15 @@ def test_interrupting_the_runner_kills_running_jobs_and_leaves_no_done_marker(tm
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "benchmark.run", *_fake_args(out, ["Slow-v0"])]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ["PYTHONPATH"]])}
-    runner = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # a shell's background job inherits SIGINT ignored, which Python keeps: give the runner the default
+    runner = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.monotonic() + 60
     while len(_launches(fakezoo)) < 2 and time.monotonic() < deadline:
         time.sleep(0.2)

@@ -41,12 +41,82 @@ def test_stack_linear_rejects_mismatched_shapes():
         kernels.stack_linear(th.randn(2, 3, 8), th.randn(2, 9, 16), th.randn(2, 16))
 
 
+def reference_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: bool) -> th.Tensor:
+    """Every slot's MLP in float64; ``x`` is ``(batch, in)`` (shared) or ``(M, batch, in)``."""
+    n_slots = layers[0][0].shape[0]
+    h = x.double().expand(n_slots, *x.shape[-2:])
+    for i, (w, b) in enumerate(layers):
+        if i > 0 and relu:
+            h = h.clamp_min(0)
+        h = th.einsum("mbi,mio->mbo", h, w.double()) + b.double().unsqueeze(1)
+    return h.float()
+
+
+def random_layers(seed: int, n_slots: int, sizes: list[int]) -> list[tuple[th.Tensor, th.Tensor]]:
+    th.manual_seed(seed)
+    return [(th.randn(n_slots, a, b) / a**0.5, th.randn(n_slots, b)) for a, b in itertools.pairwise(sizes)]
+
+
+MLP_SIZES = [[11, 256, 256, 7], [5, 3], [37, 48, 20, 45, 16], [3, 64, 1], [256, 17, 9, 300, 33, 2]]
+
+
+@needs_kernel
+@pytest.mark.parametrize("batch", [1, 2, 3, 7, 8, 12, 16])
+@pytest.mark.parametrize("sizes", MLP_SIZES, ids=lambda s: "x".join(map(str, s)))
+@pytest.mark.parametrize("relu", [True, False])
+def test_stack_mlp_matches_float64_reference(batch, sizes, relu):
+    """The fused pass (all layers of a slot in one call, ReLU in the kernel) for shared and per-slot inputs."""
+    layers = random_layers(batch + len(sizes), 6, sizes)
+    x = th.randn(batch, sizes[0])
+    for inputs in (x, x.expand(6, -1, -1), th.randn(6, batch, sizes[0])):
+        out = kernels.stack_mlp(inputs, layers, relu=relu)
+        assert out.shape == (6, batch, sizes[-1])
+        width = max(sizes) ** 0.5
+        assert th.allclose(out, reference_mlp(inputs, layers, relu), rtol=1e-5, atol=2e-5 * width)
+
+
+@needs_kernel
+@pytest.mark.parametrize("ahead", [0, 1, 2, 5, 100])
+def test_prefetch_distance_does_not_change_the_result(monkeypatch, ahead):
+    layers = random_layers(0, 5, [11, 64, 64, 7])
+    x = th.randn(3, 11)
+    expected = kernels.stack_mlp(x, layers)
+    monkeypatch.setattr(kernels, "PREFETCH_AHEAD", ahead)
+    assert th.equal(kernels.stack_mlp(x, layers), expected)
+
+
+@needs_kernel
+def test_avx2_build_matches_the_reference(monkeypatch, tmp_path):
+    """The AVX2 variant (fewer registers, other block shapes), run on this CPU when it has AVX2."""
+    if kernels.vector_isa() not in ("AVX512", "AVX2"):
+        pytest.skip("no AVX2 on this CPU")
+    avx2 = kernels._Kernel(kernels.compile_kernel("AVX2", tmp_path), "AVX2")
+    monkeypatch.setattr(kernels, "load", lambda: avx2)
+    for batch, sizes in itertools.product([1, 3, 8, 13], MLP_SIZES[:3]):
+        layers = random_layers(batch, 4, sizes)
+        x = th.randn(batch, sizes[0])
+        ref = reference_mlp(x, layers, relu=True)
+        assert th.allclose(kernels.stack_mlp(x, layers), ref, rtol=1e-5, atol=2e-5 * max(sizes) ** 0.5)
+
+
+@needs_kernel
+def test_stack_mlp_rejects_bad_inputs():
+    layers = random_layers(0, 3, [4, 8, 2])
+    with pytest.raises(ValueError, match="layer 1"):
+        kernels.stack_mlp(th.randn(2, 4), [layers[0], (th.randn(3, 9, 2), th.randn(3, 2))])
+    with pytest.raises(ValueError, match="x must be"):
+        kernels.stack_mlp(th.randn(5, 2, 4), layers)
+    with pytest.raises(ValueError, match="1 to 16 layers"):
+        kernels.stack_mlp(th.randn(2, 4), [])
+
+
 def test_supports_only_cpu_fp32_without_grad():
     h, w = th.randn(2, 3, 8), th.randn(2, 8, 7)
     expected = kernels.load() is not None
     assert kernels.supports(h, w) == expected
     assert not kernels.supports(h.double(), w.double())
     assert not kernels.supports(h.requires_grad_(), w)
+    assert not kernels.supports(th.randn(2, 3), w, w.double())  # every layer is checked
 
 
 def make_mlp(seed: int, n_in: int, arch: list[int], n_act: int) -> nn.Sequential:
@@ -70,6 +140,21 @@ def test_stack_on_both_paths_equals_the_pushed_networks(batch):
     for j, net in enumerate(nets[-4:]):
         assert th.allclose(q[j], net(x), atol=1e-5)
     assert th.allclose(stack(x), 0.5 * sum(net(x) for net in nets[-4:]), atol=1e-5)
+
+
+@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
+def test_stack_activation_on_both_paths(activation):
+    """ReLU runs fused in the kernel; other activations run per layer in torch between kernel calls."""
+    th.manual_seed(0)
+    net = nn.Sequential(nn.Linear(5, 32), activation(), nn.Linear(32, 16), activation(), nn.Linear(16, 3))
+    stack = StackedQNet(5, 3, [32, 16], capacity=3, activation_fn=activation)
+    for _ in range(3):
+        stack.push(net, weight=1.0)
+    for batch in (1, 8, 40):
+        x = th.randn(batch, 5)
+        assert th.allclose(stack.q_values(x), net(x).expand(3, -1, -1), atol=1e-5)
+        with kernels.native(False):
+            assert th.allclose(stack(x), 3 * net(x), atol=1e-5)
 
 
 def test_fallback_without_compiler_warns_and_matches(tmp_path):

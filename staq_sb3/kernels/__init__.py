@@ -2,15 +2,17 @@
 
 Acting evaluates every stored network on a handful of observations: the cost is reading M weight
 matrices once. torch's batched products (MKL) reach ~1/3 of the read bandwidth there for batches of
-2-16 rows; ``stack_linear.c`` streams each slot once with a register-blocked FMA loop and prefetches
-the next slot. It is compiled on first use with the system C compiler (``$CC``, else ``cc``) for the
-CPU's vector extension (AVX-512 or AVX2, as reported by ``torch.backends.cpu.get_cpu_capability()``),
-cached under ``$STAQ_SB3_CACHE`` (default ``~/.cache/staq_sb3``) and called through ``ctypes``,
-which releases the GIL, so StaQ's acting worker thread runs it beside the gradient step.
+2-16 rows, and a layer-by-layer pass writes every slot's activations out and reads them back.
+``stack_mlp.c`` runs all layers of one slot with the activations in L1 (register-blocked FMA loops,
+ReLU fused) and prefetches the next slot's weights while it computes. It is compiled on first use
+with the system C compiler (``$CC``, else ``cc``) for the CPU's vector extension (AVX-512 or AVX2,
+as reported by ``torch.backends.cpu.get_cpu_capability()``), cached under ``$STAQ_SB3_CACHE``
+(default ``~/.cache/staq_sb3``) and called through ``ctypes``, which releases the GIL, so StaQ's
+acting worker thread runs it beside the gradient step.
 
 Without a compiler, on another architecture, or with ``STAQ_SB3_NATIVE=0``, :func:`load` returns
-None, :func:`supports` is False and the caller uses ``torch.baddbmm``: results agree to float32 rounding (the tests
-bound the difference).
+None, :func:`supports` is False and the caller uses ``torch.baddbmm``: results agree to float32
+rounding (the tests bound the difference).
 """
 
 from __future__ import annotations
@@ -30,20 +32,24 @@ from pathlib import Path
 
 import torch as th
 
-SOURCE = Path(__file__).with_name("stack_linear.c")
-PREFETCH_AHEAD = int(os.environ.get("STAQ_SB3_PREFETCH", 65536))
-"""Floats the kernel's software prefetch runs ahead of the slot it computes (0: hardware prefetch only)."""
+SOURCE = Path(__file__).with_name("stack_mlp.c")
+PREFETCH_AHEAD = int(os.environ.get("STAQ_SB3_PREFETCH", 1))
+"""Slots the kernel's software prefetch runs ahead of the slot it computes (0: hardware prefetch only)."""
+MAX_LAYERS = 16
+"""The most linear layers one kernel call takes (``MAX_LAYERS`` in ``stack_mlp.c``)."""
 FLAGS = {"AVX512": ["-mavx512f", "-mfma", "-DSTAQ_AVX512"], "AVX2": ["-mavx2", "-mfma", "-DSTAQ_AVX2"]}
 
 
 class _Kernel:
-    """The compiled library for ``isa``; ``fn`` is its ``staq_stack_linear``."""
+    """The compiled library for ``isa``; ``fn`` is its ``staq_stack_mlp``."""
 
     def __init__(self, path: Path, isa: str) -> None:
         self.isa = isa
-        self.fn = ctypes.CDLL(str(path)).staq_stack_linear
+        self.fn = ctypes.CDLL(str(path)).staq_stack_mlp
         self.fn.restype = ctypes.c_int
-        self.fn.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_long]
+        self.fn.argtypes = (
+            [ctypes.c_int] * 3 + [ctypes.c_void_p] * 4 + [ctypes.c_long, ctypes.c_void_p] + [ctypes.c_int] * 2
+        )
 
 
 def vector_isa() -> str | None:
@@ -63,7 +69,7 @@ def cache_dir() -> Path:
 
 
 def compile_kernel(isa: str, directory: Path | None = None) -> Path:
-    """Compile ``stack_linear.c`` for ``isa`` (cached by source, flags and compiler); returns the ``.so``.
+    """Compile ``stack_mlp.c`` for ``isa`` (cached by source, flags and compiler); returns the ``.so``.
 
     :raises RuntimeError: no C compiler, or it failed (its output is in the message).
     """
@@ -74,7 +80,7 @@ def compile_kernel(isa: str, directory: Path | None = None) -> Path:
     source = SOURCE.read_bytes()
     key = hashlib.sha256(source + " ".join([compiler, *flags]).encode()).hexdigest()[:16]
     directory = cache_dir() if directory is None else directory
-    target = directory / f"stack_linear-{isa.lower()}-{key}.so"
+    target = directory / f"stack_mlp-{isa.lower()}-{key}.so"
     if target.exists():
         return target
     directory.mkdir(parents=True, exist_ok=True)
@@ -121,35 +127,72 @@ def native(enabled: bool) -> Iterator[None]:
         _enabled = previous
 
 
-def supports(h: th.Tensor, weight: th.Tensor) -> bool:
-    """Whether :func:`stack_linear` can run ``h @ weight`` (a kernel is loaded; CPU fp32 tensors, no grad)."""
+def supports(x: th.Tensor, *weights: th.Tensor) -> bool:
+    """Whether the kernel can run the layers ``weights`` on ``x`` (a kernel is loaded; CPU fp32, no grad)."""
+    tensors = (x, *weights)
     return (
         _enabled
         and load() is not None
-        and h.device.type == "cpu"
-        and h.dtype == weight.dtype == th.float32
-        and not (h.requires_grad or weight.requires_grad)
+        and all(t.device.type == "cpu" and t.dtype == th.float32 and not t.requires_grad for t in tensors)
     )
 
 
-def stack_linear(h: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
-    """``bias[m] + h[m] @ weight[m]`` for every slot ``m``: ``(M, B, I), (M, I, O), (M, O) -> (M, B, O)``.
+def stack_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: bool = True) -> th.Tensor:
+    """Every slot's MLP on its input: ``h_{l+1}[m] = act(h_l[m] @ W_l[m] + b_l[m])``, no act after the last.
+
+    :param x: ``(batch, in)``, shared by all slots, or ``(M, batch, in)``, one input per slot.
+    :param layers: ``(weight, bias)`` per layer, ``(M, in_l, out_l)`` and ``(M, out_l)``.
+    :param relu: ReLU between layers (else the identity).
+    :return: ``(M, batch, out)`` of the last layer.
 
     Call only where :func:`supports` holds. Inputs are made contiguous (the stack's buffers already are).
     """
     kernel = load()
     assert kernel is not None
-    h, weight, bias = h.contiguous(), weight.contiguous(), bias.contiguous()
-    n_slots, batch, n_in = h.shape
-    n_out = weight.shape[2]
-    if weight.shape != (n_slots, n_in, n_out) or bias.shape != (n_slots, n_out):
-        raise ValueError(
-            f"shapes do not match: h {tuple(h.shape)}, weight {tuple(weight.shape)}, bias {tuple(bias.shape)}"
-        )
-    out = h.new_empty(n_slots, batch, n_out)
+    if not 1 <= len(layers) <= MAX_LAYERS:
+        raise ValueError(f"the kernel takes 1 to {MAX_LAYERS} layers, got {len(layers)}")
+    n_slots = layers[0][0].shape[0]
+    if x.dim() == 3 and x.stride(0) == 0:
+        x = x[0]  # an input broadcast over the slots: read it once
+    shared = x.dim() == 2
+    if not shared and (x.dim() != 3 or x.shape[0] != n_slots):
+        raise ValueError(f"x must be (batch, in) or ({n_slots}, batch, in), got {tuple(x.shape)}")
+    x = x.contiguous()
+    batch, sizes = x.shape[-2], [x.shape[-1]]
+    weights, biases = [], []
+    for i, (w, b) in enumerate(layers):
+        if w.dim() != 3 or w.shape[:2] != (n_slots, sizes[-1]) or b.shape != (n_slots, w.shape[2]):
+            raise ValueError(
+                f"shapes do not match at layer {i}: input width {sizes[-1]}, weight {tuple(w.shape)}, "
+                f"bias {tuple(b.shape)}, {n_slots} slots"
+            )
+        sizes.append(w.shape[2])
+        weights.append(w.contiguous())
+        biases.append(b.contiguous())
+    out = x.new_empty(n_slots, batch, sizes[-1])
     rc = kernel.fn(
-        n_slots, batch, n_out, n_in, weight.data_ptr(), bias.data_ptr(), h.data_ptr(), out.data_ptr(), PREFETCH_AHEAD
+        n_slots,
+        batch,
+        len(layers),
+        (ctypes.c_int * len(sizes))(*sizes),
+        (ctypes.c_void_p * len(weights))(*(w.data_ptr() for w in weights)),
+        (ctypes.c_void_p * len(biases))(*(b.data_ptr() for b in biases)),
+        x.data_ptr(),
+        0 if shared else batch * sizes[0],
+        out.data_ptr(),
+        int(relu),
+        PREFETCH_AHEAD,
     )
+    if rc == -2:
+        raise MemoryError("native kernel: could not allocate its activation buffers")
     if rc != 0:
-        raise ValueError(f"native kernel refused the shapes: h {tuple(h.shape)}, weight {tuple(weight.shape)}")
+        raise ValueError(f"native kernel refused the sizes {sizes} for {n_slots} slots, batch {batch}")
     return out
+
+
+def stack_linear(h: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+    """One layer, ``bias[m] + h[m] @ weight[m]`` for every slot ``m``: ``(M, B, I), (M, I, O), (M, O) -> (M, B, O)``.
+
+    Call only where :func:`supports` holds.
+    """
+    return stack_mlp(h, [(weight, bias)], relu=False)

@@ -1,0 +1,199 @@
+/* staq_sb3 native kernel: the whole stacked MLP for a small batch (acting).
+ *
+ *   h_0 = x[m],  h_{l+1} = act(bias_l[m] + h_l @ w_l[m]),  out[m] = h_L      for every slot m
+ *   w_l: (M, I_l, O_l), bias_l: (M, O_l), x: (B, I_0) shared by all slots (x_stride 0) or (M, B, I_0),
+ *   out: (M, B, O_{L-1}); act is ReLU between layers (relu = 1) or the identity, none after the last.
+ *
+ * Acting reads every slot's weights once per step, so it is memory-bandwidth bound. One slot at a time,
+ * this kernel runs all its layers with the activations in L1 (B x width floats), so each weight is
+ * read once and no intermediate leaves the cache. Each layer keeps a register block of
+ * (rows x outputs) accumulators: broadcast h[b, i], FMA with a row of w. Blocks with few
+ * accumulators (narrow outputs, few rows) split the inner loop into interleaved partial sums, so that
+ * FMA latency does not serialise them. While slot m computes, the weights of slot m + ahead are
+ * prefetched into L2, spread evenly over slot m's inner iterations.
+ * Single-threaded; compiled at run time by staq_sb3/kernels/__init__.py with -DSTAQ_AVX512 or
+ * -DSTAQ_AVX2. Any sizes (the last O % VW outputs use masked loads). fp32, C-contiguous.
+ */
+#include <stddef.h>
+#include <stdlib.h>
+#include <immintrin.h>
+
+#if defined(STAQ_AVX512)
+typedef __m512 vec;
+#define VW 16  /* floats per vector */
+#define ACC 16 /* accumulators per register block (of 32 registers) */
+#define VLOAD _mm512_loadu_ps
+#define VSTORE _mm512_storeu_ps
+#define VSET1 _mm512_set1_ps
+#define VFMA _mm512_fmadd_ps
+#define VADD _mm512_add_ps
+#define VRELU(v) _mm512_max_ps(v, _mm512_setzero_ps())
+typedef __mmask16 vmask;
+#define VMASK(n) ((__mmask16)((1u << (n)) - 1u))
+#define VLOADM(p, m) _mm512_maskz_loadu_ps(m, p)
+#define VSTOREM(p, m, v) _mm512_mask_storeu_ps(p, m, v)
+#elif defined(STAQ_AVX2)
+typedef __m256 vec;
+#define VW 8
+#define ACC 8 /* of 16 registers */
+#define VLOAD _mm256_loadu_ps
+#define VSTORE _mm256_storeu_ps
+#define VSET1 _mm256_set1_ps
+#define VFMA _mm256_fmadd_ps
+#define VADD _mm256_add_ps
+#define VRELU(v) _mm256_max_ps(v, _mm256_setzero_ps())
+typedef __m256i vmask;
+#define VMASK(n) _mm256_cmpgt_epi32(_mm256_set1_epi32(n), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+#define VLOADM(p, m) _mm256_maskload_ps(p, m)
+#define VSTOREM(p, m, v) _mm256_maskstore_ps(p, m, v)
+#else
+#error "define STAQ_AVX512 or STAQ_AVX2"
+#endif
+#define LINE 16     /* floats per 64-byte cache line */
+#define MAX_LAYERS 16
+#define INLINE static inline __attribute__((always_inline))
+
+/* The software-prefetch stream: the weight matrices of one slot, segment by segment. */
+typedef struct {
+  const float* p[MAX_LAYERS];
+  const float* end[MAX_LAYERS];
+  int seg, n_seg, per_iter;
+} prefetcher;
+
+/* Issue the stream's next per_iter prefetches (into L2). */
+INLINE void prefetch_step(prefetcher* pf) {
+  for (int k = 0; k < pf->per_iter && pf->seg < pf->n_seg; k++) {
+    _mm_prefetch((const char*)pf->p[pf->seg], _MM_HINT_T1);
+    pf->p[pf->seg] += LINE;
+    if (pf->p[pf->seg] >= pf->end[pf->seg]) pf->seg++;
+  }
+}
+
+/* A register block: NB batch rows x NV vectors of outputs over all I inputs, with K interleaved
+ * partial sums over the inputs. MASKED: a single vector of the last n < VW outputs. */
+#define BLOCK(NAME, NB, NV, K, MASKED)                                                             \
+  INLINE void NAME(int O, int I, int n, const float* w, const float* bias, const float* h,       \
+                   float* out, int relu, prefetcher* pf) {                                        \
+    const vmask mask = VMASK(MASKED ? n : 0);                                                     \
+    (void)mask;                                                                                   \
+    vec acc[K][NB][NV];                                                                           \
+    _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                       \
+      vec b = MASKED ? VLOADM(bias, mask) : VLOAD(bias + v * VW);                                 \
+      _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) {                                     \
+        acc[0][r][v] = b;                                                                         \
+        _Pragma("GCC unroll 16") for (int k = 1; k < K; k++) acc[k][r][v] = VSET1(0.0f);          \
+      }                                                                                           \
+    }                                                                                             \
+    int i = 0;                                                                                    \
+    for (; i + K <= I; i += K) {                                                                  \
+      prefetch_step(pf);                                                                          \
+      _Pragma("GCC unroll 16") for (int k = 0; k < K; k++) {                                      \
+        const float* wi = w + (size_t)(i + k) * O;                                                \
+        vec x[NV];                                                                                \
+        _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++)                                     \
+          x[v] = MASKED ? VLOADM(wi, mask) : VLOAD(wi + v * VW);                                  \
+        _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) {                                   \
+          vec hr = VSET1(h[(size_t)r * I + i + k]);                                               \
+          _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++)                                   \
+            acc[k][r][v] = VFMA(x[v], hr, acc[k][r][v]);                                          \
+        }                                                                                         \
+      }                                                                                           \
+    }                                                                                             \
+    for (; i < I; i++) {                                                                          \
+      const float* wi = w + (size_t)i * O;                                                        \
+      _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                     \
+        vec x = MASKED ? VLOADM(wi, mask) : VLOAD(wi + v * VW);                                   \
+        _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++)                                     \
+          acc[0][r][v] = VFMA(x, VSET1(h[(size_t)r * I + i]), acc[0][r][v]);                      \
+      }                                                                                           \
+    }                                                                                             \
+    _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++)                                         \
+      _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                     \
+        vec a = acc[0][r][v];                                                                     \
+        _Pragma("GCC unroll 16") for (int k = 1; k < K; k++) a = VADD(a, acc[k][r][v]);           \
+        if (relu) a = VRELU(a);                                                                   \
+        if (MASKED) VSTOREM(out + (size_t)r * O, mask, a);                                        \
+        else VSTORE(out + (size_t)r * O + v * VW, a);                                             \
+      }                                                                                           \
+  }
+
+/* For each row count NB: a wide block (NB x ACC/NB vectors), a one-vector block and a masked tail,
+ * the last two with enough partial sums for ACC/2 independent FMA chains. */
+#define ROW_BLOCKS(NB, KN)                                                                         \
+  BLOCK(wide_##NB, NB, ACC / NB, 1, 0)                                                            \
+  BLOCK(one_##NB, NB, 1, KN, 0)                                                                   \
+  BLOCK(tail_##NB, NB, 1, KN, 1)
+ROW_BLOCKS(8, 1) ROW_BLOCKS(4, ACC / 8) ROW_BLOCKS(2, ACC / 4) ROW_BLOCKS(1, ACC / 2)
+
+static const int ROWS[4] = {8, 4, 2, 1};
+
+/* Inner-loop iterations (prefetch steps) of one layer for B rows. */
+static long layer_iters(int B, int I, int O) {
+  static const int KN[4] = {1, ACC / 8, ACC / 4, ACC / 2};
+  long iters = 0;
+  for (int k = 0, b = 0; k < 4; k++)
+    for (; b + ROWS[k] <= B; b += ROWS[k]) {
+      int wide = (ACC / ROWS[k]) * VW;
+      long narrow = (O % wide) / VW + (O % VW != 0);
+      iters += (long)I * (O / wide) + narrow * (I / KN[k]);
+    }
+  return iters;
+}
+
+/* One layer for one slot: out (B, O) = act(bias + h (B, I) @ w (I, O)). */
+static void layer(int B, int I, int O, const float* w, const float* bias, const float* h, float* out,
+                  int relu, prefetcher* pf) {
+  int b = 0;
+#define ROW_GROUP(NB)                                                                             \
+  for (; b + NB <= B; b += NB) {                                                                  \
+    const float* hb = h + (size_t)b * I;                                                          \
+    float* ob = out + (size_t)b * O;                                                              \
+    int o = 0;                                                                                    \
+    for (; o + (ACC / NB) * VW <= O; o += (ACC / NB) * VW)                                        \
+      wide_##NB(O, I, 0, w + o, bias + o, hb, ob + o, relu, pf);                                  \
+    for (; o + VW <= O; o += VW) one_##NB(O, I, 0, w + o, bias + o, hb, ob + o, relu, pf);        \
+    if (o < O) tail_##NB(O, I, O - o, w + o, bias + o, hb, ob + o, relu, pf);                     \
+  }
+  ROW_GROUP(8) ROW_GROUP(4) ROW_GROUP(2) ROW_GROUP(1)
+#undef ROW_GROUP
+}
+
+/* Returns 0, -1 for bad sizes, -2 when out of memory. sizes: L + 1 layer widths (I_0, O_0 = I_1, ...).
+ * ahead: the slot distance of the software prefetch (0: none, leave it to the hardware prefetcher). */
+int staq_stack_mlp(int M, int B, int L, const int* sizes, const float* const* w, const float* const* bias,
+                   const float* x, long x_stride, float* out, int relu, int ahead) {
+  if (M < 1 || B < 1 || L < 1 || L > MAX_LAYERS || ahead < 0) return -1;
+  int widest = 0;
+  long lines = 0, iters = 0;
+  for (int l = 0; l <= L; l++) {
+    if (sizes[l] < 1) return -1;
+    if (l > 0 && l < L && sizes[l] > widest) widest = sizes[l];
+    if (l < L) {
+      lines += ((long)sizes[l] * sizes[l + 1] + LINE - 1) / LINE;
+      iters += layer_iters(B, sizes[l], sizes[l + 1]);
+    }
+  }
+  float* work = NULL; /* two ping-pong activation buffers (B x widest) */
+  if (L > 1 && !(work = malloc(sizeof(float) * 2 * (size_t)B * widest))) return -2;
+  if (iters < 1) iters = 1; /* narrow layers with fewer inputs than partial sums: no prefetch steps */
+  prefetcher pf = {.n_seg = 0, .per_iter = ahead > 0 ? (int)((lines + iters - 1) / iters) : 0};
+  for (int m = 0; m < M; m++) {
+    pf.seg = 0;
+    pf.n_seg = m + ahead < M && ahead > 0 ? L : 0;
+    for (int l = 0; l < pf.n_seg; l++) {
+      const size_t n = (size_t)sizes[l] * sizes[l + 1];
+      pf.p[l] = w[l] + (size_t)(m + ahead) * n;
+      pf.end[l] = pf.p[l] + n;
+    }
+    const float* h = x + (size_t)m * x_stride;
+    for (int l = 0; l < L; l++) {
+      const int I = sizes[l], O = sizes[l + 1];
+      const int last = l == L - 1;
+      float* dst = last ? out + (size_t)m * B * O : work + (size_t)(l % 2) * B * widest;
+      layer(B, I, O, w[l] + (size_t)m * I * O, bias[l] + (size_t)m * O, h, dst, relu && !last, &pf);
+      h = dst;
+    }
+  }
+  free(work);
+  return 0;
+}
