@@ -7,8 +7,10 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
 1. acting forward (batch 1 and 8, full stack) / memory-bandwidth floor, where the floor is the
    stack's weight bytes read by ``tensor.sum()`` on a buffer of the same size, timed in this run;
 2. policy update + logits-cache refresh of a full 50K buffer: M = 300 / M = 1;
-3. steady-state ``learn()`` throughput, full stack, paper settings, one gradient step of batch 256 per
-   environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network, n_envs = 1 and 8;
+3. steady-state ``learn()`` throughput (full stack, full 50K replay buffer), paper settings, one gradient
+   step of batch 256 per environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network,
+   n_envs = 1 and 8; and StaQ M = 300 without its worker thread (``overlap_acting`` and
+   ``overlap_targets`` off: one core, as DQN) / DQN;
 4. resident memory of StaQ M = 300 and DQN (fresh subprocesses), stack bytes / raw weight bytes;
 5. on CUDA only: deterministic acting steps/s on DiscreteHopper-v4 (paper DQN: 1460, StaQ: 640),
    training M = 300 / M = 1, and device-to-host synchronisations per training step.
@@ -240,11 +242,17 @@ def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]
             "StaQ M=1": staq_model(1, device, n_envs),
             "DQN": dqn_model(device, n_envs),
         }
+        if device.type == "cpu":  # what the worker thread (a second core) buys
+            models["StaQ M=300, one thread"] = staq_model(
+                300, device, n_envs, overlap_acting=False, overlap_targets=False
+            )
         for model in models.values():
-            model.learn(1500)  # past learning_starts: every step now trains
+            # steady state: a full 50K replay buffer (and a full stack), past learning_starts
+            fill_buffer(model, 50_000)
+            model.learn(1500)
         rates = interleaved({name: (lambda m=m: learn_rate(m, steps)) for name, m in models.items()}, rounds)
         goal = 0.5 if n_envs == 1 else 0.8
-        for name in ("StaQ M=300", "StaQ M=1"):
+        for name in [name for name in models if name.startswith("StaQ")]:
             results.append(
                 Result(
                     f"learn() steps/s, n_envs={n_envs}: {name} / DQN",

@@ -20,7 +20,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
-from staq_sb3.buffers import LogitsReplayBuffer
+from staq_sb3.buffers import LogitsReplayBuffer, LogitsReplayBufferSamples
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
 from staq_sb3.policies import StaQPolicy
 from staq_sb3.stacked import StackedQNet
@@ -71,6 +71,11 @@ class StaQ(OffPolicyAlgorithm):
     :param overlap_acting: compute the stack's logits of each new observation on a worker thread while
         the critic takes its gradient step (the results are identical; a replay row whose logits are
         not ready is waited for). ``None``: on when the device is the CPU and there are >= 2 cores.
+    :param overlap_targets: when a ``train()`` call takes several gradient steps, draw the next
+        minibatch and compute its TD target (target networks and cached logits only, not the online
+        critic) on the worker thread while the critic takes the current step, whenever the worker is
+        idle. The same draws happen in the same order, so the results are identical. No prefetch
+        crosses a target update. ``None``: as ``overlap_acting``.
     :param replay_buffer_class: a subclass of :class:`~staq_sb3.buffers.LogitsReplayBuffer` (default).
     :param replay_buffer_kwargs: keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
@@ -114,6 +119,7 @@ class StaQ(OffPolicyAlgorithm):
         target_estimate: str = "sample",
         max_grad_norm: float | None = None,
         overlap_acting: bool | None = None,
+        overlap_targets: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
@@ -182,6 +188,7 @@ class StaQ(OffPolicyAlgorithm):
         self.target_estimate = target_estimate
         self.max_grad_norm = max_grad_norm
         self.overlap_acting = overlap_acting
+        self.overlap_targets = overlap_targets
         # Iteration bookkeeping (saved with the model)
         self._n_policy_updates = 0
         # Iteration k runs from _iteration_start to _next_policy_update; iteration 0 ends
@@ -299,10 +306,20 @@ class StaQ(OffPolicyAlgorithm):
         stored[ended] = final
         return logits, stored
 
-    def _use_overlap(self) -> bool:
-        if self.overlap_acting is None:
+    def _use_overlap(self, setting: bool | None) -> bool:
+        """``overlap_acting`` or ``overlap_targets``: as set, or by default on CPU with >= 2 cores."""
+        if setting is None:
             return self.device.type == "cpu" and (os.cpu_count() or 1) >= 2
-        return self.overlap_acting
+        return setting
+
+    def _worker(self) -> ThreadPoolExecutor:
+        """The worker thread (one, so its jobs run in submission order)."""
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="staq-worker")
+        return self._executor
+
+    def _worker_idle(self) -> bool:
+        return not (isinstance(self._last_logits, Future) and not self._last_logits.done())
 
     def _store_transition(
         self,
@@ -318,11 +335,9 @@ class StaQ(OffPolicyAlgorithm):
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
         terminal = np.stack([infos[i]["terminal_observation"] for i in ended]) if ended else None
-        if self._use_overlap():
+        if self._use_overlap(self.overlap_acting):
             # Runs while the critic trains; the next action and any read of this row wait for it
-            if self._executor is None:
-                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="staq-acting")
-            future = self._executor.submit(self._next_state_logits, np.array(new_obs), terminal, ended)
+            future = self._worker().submit(self._next_state_logits, np.array(new_obs), terminal, ended)
             self._last_logits = future
             replay_buffer.store_next_logits(lambda: future.result()[1])
         else:
@@ -349,11 +364,23 @@ class StaQ(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         tau = self.ent_weight
-        loss_sum = th.zeros((), device=self.device)
-        for _ in range(gradient_steps):
+
+        def minibatch() -> tuple[LogitsReplayBufferSamples, th.Tensor]:
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             with th.no_grad():
                 y = self._td_target(data.next_observations, data.next_logits, data.rewards, data.dones, tau)
+            return data, y
+
+        overlap = self._use_overlap(self.overlap_targets)
+        loss_sum = th.zeros((), device=self.device)
+        prefetched: Future | None = None
+        for step in range(gradient_steps):
+            # Minibatches are drawn one after the other, on whichever thread: the same draws as sequentially
+            data, y = prefetched.result() if prefetched is not None else minibatch()
+            prefetched = None
+            targets_change = (self._n_updates + 1) % self.target_update_interval == 0
+            if overlap and step + 1 < gradient_steps and not targets_change and self._worker_idle():
+                prefetched = self._worker().submit(minibatch)  # the next target, beside this step
             q = self.q_net(data.observations).gather(1, data.actions.long())
             loss = F.mse_loss(q, y)
             loss_sum += loss.detach()
@@ -363,7 +390,7 @@ class StaQ(OffPolicyAlgorithm):
                 th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
             self._n_updates += 1
-            if self._n_updates % self.target_update_interval == 0:
+            if targets_change:
                 self._update_targets()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         # Accumulated on the device: read back once per log dump, not once per step (no GPU sync)

@@ -1,3 +1,5 @@
+import threading
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -341,6 +343,31 @@ def test_overlapped_acting_gives_the_same_run():
     runs = [
         StaQ("MlpPolicy", "CartPole-v1", seed=5, overlap_acting=overlap, **FAST).learn(500) for overlap in (False, True)
     ]
+    assert_same_params(params(runs[0]), params(runs[1]))
+    assert th.equal(runs[0].replay_buffer.next_logits, runs[1].replay_buffer.next_logits)
+
+
+@pytest.mark.parametrize("target_estimate", ["sample", "expected"])
+def test_overlapped_targets_give_the_same_run(target_estimate):
+    """Minibatches drawn on the worker thread: the same draws, the same run, target updates mid-call."""
+    # 4 gradient steps per call and targets updated every 7 steps: updates fall inside train() calls
+    settings = dict(FAST, gradient_steps=4, target_update_interval=7, target_estimate=target_estimate)
+    runs, threads = [], []
+    for overlap in (False, True):
+        model = StaQ(
+            "MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), seed=3, overlap_targets=overlap, **settings
+        )
+        sample, names = model.replay_buffer.sample, set()
+
+        def recording_sample(*args, sample=sample, names=names, **kwargs):
+            names.add(threading.current_thread().name)
+            return sample(*args, **kwargs)
+
+        model.replay_buffer.sample = recording_sample
+        runs.append(model.learn(600))
+        threads.append(names)
+    assert not any(name.startswith("staq-worker") for name in threads[0])
+    assert any(name.startswith("staq-worker") for name in threads[1])  # the prefetch did run
     assert_same_params(params(runs[0]), params(runs[1]))
     assert th.equal(runs[0].replay_buffer.next_logits, runs[1].replay_buffer.next_logits)
 
