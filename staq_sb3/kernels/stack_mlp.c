@@ -53,19 +53,26 @@ typedef __m256i vmask;
 #define MAX_LAYERS 16
 #define INLINE static inline __attribute__((always_inline))
 
-/* The software-prefetch stream: the weight matrices of one slot, segment by segment. */
+/* The software-prefetch stream: the weight matrices of one slot, segment by segment. A register block
+ * copies the current segment (cur, end) into locals for its loop, so that they stay in registers. */
 typedef struct {
   const float* p[MAX_LAYERS];
   const float* end[MAX_LAYERS];
+  const float *cur, *cur_end;
   int seg, n_seg, per_iter;
 } prefetcher;
 
-/* Issue the stream's next per_iter prefetches (into L2). */
-INLINE void prefetch_step(prefetcher* pf) {
-  for (int k = 0; k < pf->per_iter && pf->seg < pf->n_seg; k++) {
-    _mm_prefetch((const char*)pf->p[pf->seg], _MM_HINT_T1);
-    pf->p[pf->seg] += LINE;
-    if (pf->p[pf->seg] >= pf->end[pf->seg]) pf->seg++;
+/* Issue the stream's next per_iter prefetches (into L2); *cur, *end: its current segment. */
+INLINE void prefetch_step(prefetcher* pf, const float** cur, const float** end) {
+  for (int k = 0; k < pf->per_iter; k++) {
+    if (*cur >= *end) {
+      if (pf->seg >= pf->n_seg) return;
+      *cur = pf->p[pf->seg];
+      *end = pf->end[pf->seg];
+      pf->seg++;
+    }
+    _mm_prefetch((const char*)*cur, _MM_HINT_T1);
+    *cur += LINE;
   }
 }
 
@@ -77,6 +84,7 @@ INLINE void prefetch_step(prefetcher* pf) {
     const vmask mask = VMASK(MASKED ? n : 0);                                                     \
     (void)mask;                                                                                   \
     vec acc[K][NB][NV];                                                                           \
+    const float *pf_cur = pf->cur, *pf_end = pf->cur_end;                                         \
     _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                       \
       vec b = MASKED ? VLOADM(bias, mask) : VLOAD(bias + v * VW);                                 \
       _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) {                                     \
@@ -86,7 +94,7 @@ INLINE void prefetch_step(prefetcher* pf) {
     }                                                                                             \
     int i = 0;                                                                                    \
     for (; i + K <= I; i += K) {                                                                  \
-      prefetch_step(pf);                                                                          \
+      prefetch_step(pf, &pf_cur, &pf_end);                                                        \
       _Pragma("GCC unroll 16") for (int k = 0; k < K; k++) {                                      \
         const float* wi = w + (size_t)(i + k) * O;                                                \
         vec x[NV];                                                                                \
@@ -107,6 +115,8 @@ INLINE void prefetch_step(prefetcher* pf) {
           acc[0][r][v] = VFMA(x, VSET1(h[(size_t)r * I + i]), acc[0][r][v]);                      \
       }                                                                                           \
     }                                                                                             \
+    pf->cur = pf_cur;                                                                             \
+    pf->cur_end = pf_end;                                                                         \
     _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++)                                         \
       _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                     \
         vec a = acc[0][r][v];                                                                     \
@@ -179,6 +189,7 @@ int staq_stack_mlp(int M, int B, int L, const int* sizes, const float* const* w,
   prefetcher pf = {.n_seg = 0, .per_iter = ahead > 0 ? (int)((lines + iters - 1) / iters) : 0};
   for (int m = 0; m < M; m++) {
     pf.seg = 0;
+    pf.cur = pf.cur_end = NULL;
     pf.n_seg = m + ahead < M && ahead > 0 ? L : 0;
     for (int l = 0; l < pf.n_seg; l++) {
       const size_t n = (size_t)sizes[l] * sizes[l + 1];
