@@ -10,7 +10,8 @@
  * (rows x outputs) accumulators: broadcast h[b, i], FMA with a row of w. Blocks with few
  * accumulators (narrow outputs, few rows) split the inner loop into interleaved partial sums, so that
  * FMA latency does not serialise them. While slot m computes, the weights of slot m + ahead are
- * prefetched into L2, spread evenly over slot m's inner iterations.
+ * prefetched into L2, spread evenly over slot m's inner iterations (except where a single row reads
+ * the weights in order: the hardware prefetcher does better there).
  * Single-threaded; compiled at run time by staq_sb3/kernels/__init__.py with -DSTAQ_AVX512 or
  * -DSTAQ_AVX2. Any sizes (the last O % VW outputs use masked loads). fp32, C-contiguous.
  */
@@ -183,6 +184,12 @@ int staq_stack_mlp(int M, int B, int L, const int* sizes, const float* const* w,
       iters += layer_iters(B, sizes[l], sizes[l + 1]);
     }
   }
+  /* A single row whose blocks span every output reads each weight matrix in order, which the hardware
+   * prefetcher streams faster than software prefetches into L2 do (M = 300 Hopper nets: 1.15-1.25x
+   * the read floor, against 1.35x) */
+  int in_order = B == 1;
+  for (int l = 1; l <= L; l++) in_order = in_order && sizes[l] <= ACC * VW;
+  if (in_order) ahead = 0;
   float* work = NULL; /* two ping-pong activation buffers (B x widest) */
   if (L > 1 && !(work = malloc(sizeof(float) * 2 * (size_t)B * widest))) return -2;
   if (iters < 1) iters = 1; /* narrow layers with fewer inputs than partial sums: no prefetch steps */
