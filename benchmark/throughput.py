@@ -127,7 +127,7 @@ def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
                     "forward_torch": forward_torch,
                     "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
                 },
-                rounds=3,
+                rounds=10,  # cheap (about 1 s a round), and the ratio of memory-bound timings is noisy
             )
             ratio = times["forward"] / times["read"]
             kernel = kernels.load() if device.type == "cpu" else None
