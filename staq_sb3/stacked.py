@@ -160,7 +160,7 @@ class StackedQNet(nn.Module):
         """
         layers = [(w[slots], b[slots]) for w, b in map(self.layer, range(self.n_layers))]
         h = x.flatten(1)
-        native = h.shape[0] <= self.small_batch and kernels.supports(h, *(w for w, _ in layers))
+        native = 0 < h.shape[0] <= self.small_batch and kernels.supports(h, *(w for w, _ in layers))
         if native and isinstance(self.activation, nn.ReLU):
             return kernels.stack_mlp(h, layers, relu=True)
         h = h.unsqueeze(0)  # (1, batch, in): broadcast over the slots

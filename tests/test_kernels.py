@@ -157,6 +157,13 @@ def test_stack_activation_on_both_paths(activation):
             assert th.allclose(stack(x), 3 * net(x), atol=1e-5)
 
 
+def test_empty_batch_gives_empty_logits():
+    stack = StackedQNet(3, 2, [8], capacity=2)
+    stack.push(make_mlp(0, 3, [8], 2))
+    assert stack(th.zeros(0, 3)).shape == (0, 2)
+    assert stack.q_values(th.zeros(0, 3)).shape == (1, 0, 2)
+
+
 def test_fallback_without_compiler_warns_and_matches(tmp_path):
     """With no usable compiler the kernel is unavailable (one warning) and the stack still works."""
     code = (
