@@ -195,6 +195,18 @@ def test_disabled_by_environment_variable():
     assert proc.stdout.strip() == "None"
 
 
+@pytest.mark.parametrize(("value", "expected", "warns"), [("0", 0, False), ("-1", 1, True), ("x", 1, True)])
+def test_prefetch_setting_from_the_environment(value, expected, warns):
+    code = (
+        "import warnings; warnings.simplefilter('always')\nfrom staq_sb3 import kernels; print(kernels.PREFETCH_AHEAD)"
+    )
+    env = {"STAQ_SB3_PREFETCH": value, "PATH": "/usr/bin:/bin"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(expected)
+    assert ("not a whole number" in proc.stderr) == warns
+
+
 @needs_kernel
 def test_compile_is_cached_by_source_and_flags(tmp_path):
     isa = kernels.load().isa

@@ -33,8 +33,21 @@ from pathlib import Path
 import torch as th
 
 SOURCE = Path(__file__).with_name("stack_mlp.c")
-PREFETCH_AHEAD = int(os.environ.get("STAQ_SB3_PREFETCH", 1))
-"""Slots the kernel's software prefetch runs ahead of the slot it computes (0: hardware prefetch only)."""
+
+
+def _prefetch_setting(default: int = 1) -> int:
+    value = os.environ.get("STAQ_SB3_PREFETCH", "").strip()
+    if not value:
+        return default
+    if not value.isdigit():
+        warnings.warn(f"STAQ_SB3_PREFETCH={value!r} is not a whole number >= 0; using {default}", stacklevel=2)
+        return default
+    return int(value)
+
+
+PREFETCH_AHEAD = _prefetch_setting()
+"""Slots the kernel's software prefetch runs ahead of the slot it computes (``$STAQ_SB3_PREFETCH``,
+default 1; 0: hardware prefetch only)."""
 MAX_LAYERS = 16
 """The most linear layers one kernel call takes (``MAX_LAYERS`` in ``stack_mlp.c``)."""
 FLAGS = {"AVX512": ["-mavx512f", "-mfma", "-DSTAQ_AVX512"], "AVX2": ["-mavx2", "-mfma", "-DSTAQ_AVX2"]}
