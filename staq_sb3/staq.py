@@ -147,6 +147,8 @@ class StaQ(OffPolicyAlgorithm):
             batch_size=batch_size,
             buffer_size=buffer_size,
             policy_kwargs=policy_kwargs,
+            overlap_acting=overlap_acting,
+            overlap_targets=overlap_targets,
         )
         super().__init__(
             policy,
@@ -587,6 +589,8 @@ def _check_hyperparameters(
     batch_size: int,
     buffer_size: int,
     policy_kwargs: dict[str, Any] | None,
+    overlap_acting: bool | None,
+    overlap_targets: bool | None,
 ) -> None:
     """Validate StaQ's hyperparameters up front; every message names the argument, value and range."""
 
@@ -620,5 +624,8 @@ def _check_hyperparameters(
         fail("batch_size", batch_size, "expected an integer >= 1")
     if buffer_size < 1:
         fail("buffer_size", buffer_size, "expected an integer >= 1")
+    for name, value in (("overlap_acting", overlap_acting), ("overlap_targets", overlap_targets)):
+        if value is not None and not isinstance(value, bool):
+            fail(name, value, "expected True, False or None (auto: on for the CPU with >= 2 cores)")
     if policy_kwargs and policy_kwargs.get("memory_size", memory_size) != memory_size:
         fail("policy_kwargs", policy_kwargs, "memory_size is StaQ's own argument, not a policy keyword")

@@ -289,6 +289,8 @@ def test_cuda_device_trains():
         (dict(target_estimate="mc"), "target_estimate"),
         (dict(policy_update_interval=0), "policy_update_interval"),
         (dict(target_update_interval=0), "target_update_interval"),
+        (dict(overlap_acting="yes"), "overlap_acting"),
+        (dict(overlap_targets=1), "overlap_targets"),
     ],
 )
 def test_bad_hyperparameters_raise_naming_the_argument(kwargs, name):
