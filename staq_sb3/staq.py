@@ -321,6 +321,7 @@ class StaQ(OffPolicyAlgorithm):
         return self._executor
 
     def _worker_idle(self) -> bool:
+        """No acting job of the worker is still running (a prefetched minibatch would queue behind it)."""
         return not (isinstance(self._last_logits, Future) and not self._last_logits.done())
 
     def _store_transition(

@@ -14,9 +14,15 @@ needs_kernel = pytest.mark.skipif(
 )
 
 
-def reference(h: th.Tensor, w: th.Tensor, b: th.Tensor) -> th.Tensor:
-    """``b + h @ w`` per slot in float64."""
-    return (th.einsum("mbi,mio->mbo", h.double(), w.double()) + b.double().unsqueeze(1)).float()
+def reference_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: bool) -> th.Tensor:
+    """Every slot's MLP in float64; ``x`` is ``(batch, in)`` (shared) or ``(M, batch, in)``."""
+    n_slots = layers[0][0].shape[0]
+    h = x.double().expand(n_slots, *x.shape[-2:])
+    for i, (w, b) in enumerate(layers):
+        if i > 0 and relu:
+            h = h.clamp_min(0)
+        h = th.einsum("mbi,mio->mbo", h, w.double()) + b.double().unsqueeze(1)
+    return h.float()
 
 
 @needs_kernel
@@ -29,7 +35,7 @@ def test_stack_linear_matches_float64_reference(batch, n_in, n_out):
     h, w, b = th.randn(n_slots, batch, n_in), th.randn(n_slots, n_in, n_out) / n_in**0.5, th.randn(n_slots, n_out)
     out = kernels.stack_linear(h, w, b)
     assert out.shape == (n_slots, batch, n_out)
-    ref = reference(h, w, b)
+    ref = reference_mlp(h, [(w, b)], relu=False)
     assert th.allclose(out, ref, rtol=1e-5, atol=1e-5 * n_in**0.5)
     # and to the torch fallback the stack would otherwise use
     assert th.allclose(out, th.baddbmm(b.unsqueeze(1), h, w), rtol=1e-5, atol=1e-5)
@@ -39,17 +45,6 @@ def test_stack_linear_matches_float64_reference(batch, n_in, n_out):
 def test_stack_linear_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="shapes"):
         kernels.stack_linear(th.randn(2, 3, 8), th.randn(2, 9, 16), th.randn(2, 16))
-
-
-def reference_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: bool) -> th.Tensor:
-    """Every slot's MLP in float64; ``x`` is ``(batch, in)`` (shared) or ``(M, batch, in)``."""
-    n_slots = layers[0][0].shape[0]
-    h = x.double().expand(n_slots, *x.shape[-2:])
-    for i, (w, b) in enumerate(layers):
-        if i > 0 and relu:
-            h = h.clamp_min(0)
-        h = th.einsum("mbi,mio->mbo", h, w.double()) + b.double().unsqueeze(1)
-    return h.float()
 
 
 def random_layers(seed: int, n_slots: int, sizes: list[int]) -> list[tuple[th.Tensor, th.Tensor]]:

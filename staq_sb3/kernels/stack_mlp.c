@@ -128,25 +128,26 @@ INLINE void prefetch_step(prefetcher* pf, const float** cur, const float** end) 
       }                                                                                           \
   }
 
-/* For each row count NB: a wide block (NB x ACC/NB vectors), a one-vector block and a masked tail,
- * the last two with enough partial sums for ACC/2 independent FMA chains. */
-#define ROW_BLOCKS(NB, KN)                                                                         \
+/* Partial sums of the one-vector blocks of NB rows: enough for ACC/2 independent FMA chains. */
+#define PARTIALS(NB) (ACC / (2 * (NB)) > 1 ? ACC / (2 * (NB)) : 1)
+
+/* For each row count NB: a wide block (NB x ACC/NB vectors), a one-vector block and a masked tail. */
+#define ROW_BLOCKS(NB)                                                                             \
   BLOCK(wide_##NB, NB, ACC / NB, 1, 0)                                                            \
-  BLOCK(one_##NB, NB, 1, KN, 0)                                                                   \
-  BLOCK(tail_##NB, NB, 1, KN, 1)
-ROW_BLOCKS(8, 1) ROW_BLOCKS(4, ACC / 8) ROW_BLOCKS(2, ACC / 4) ROW_BLOCKS(1, ACC / 2)
+  BLOCK(one_##NB, NB, 1, PARTIALS(NB), 0)                                                         \
+  BLOCK(tail_##NB, NB, 1, PARTIALS(NB), 1)
+ROW_BLOCKS(8) ROW_BLOCKS(4) ROW_BLOCKS(2) ROW_BLOCKS(1)
 
 static const int ROWS[4] = {8, 4, 2, 1};
 
-/* Inner-loop iterations (prefetch steps) of one layer for B rows. */
+/* Inner-loop iterations (prefetch steps) of one layer for B rows: the row groups and blocks of layer(). */
 static long layer_iters(int B, int I, int O) {
-  static const int KN[4] = {1, ACC / 8, ACC / 4, ACC / 2};
   long iters = 0;
   for (int k = 0, b = 0; k < 4; k++)
     for (; b + ROWS[k] <= B; b += ROWS[k]) {
       int wide = (ACC / ROWS[k]) * VW;
       long narrow = (O % wide) / VW + (O % VW != 0);
-      iters += (long)I * (O / wide) + narrow * (I / KN[k]);
+      iters += (long)I * (O / wide) + narrow * (I / PARTIALS(ROWS[k]));
     }
   return iters;
 }
