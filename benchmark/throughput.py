@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import subprocess
@@ -265,6 +266,66 @@ def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]
     return results
 
 
+# -- 3b. learn() under the thread settings users run -----------------------------------------
+THREAD_SETTINGS: dict[str, tuple[dict[str, str], int | None]] = {
+    # name: (environment variables of the fresh process, torch.set_num_threads(n) in it or None)
+    "torch's default": ({}, None),
+    "torch.set_num_threads(1)": ({}, 1),  # what rl_zoo3.train --num-threads 1 does
+    "OMP_NUM_THREADS=1": ({"OMP_NUM_THREADS": "1"}, None),
+}
+
+_THREADS_SCRIPT = """
+import json, sys, warnings, torch as th
+warnings.filterwarnings("ignore", message=".*is out of date", category=DeprecationWarning)
+if {set_threads!r} is not None:
+    th.set_num_threads({set_threads!r})
+sys.path.insert(0, {root!r})
+from benchmark.throughput import staq_model, dqn_model, fill_buffer, learn_rate, interleaved
+cpu = th.device("cpu")
+models = {{
+    "StaQ M=300": staq_model(300, cpu),
+    "StaQ M=300, worker off": staq_model(300, cpu, overlap_acting=False, overlap_targets=False),
+    "DQN": dqn_model(cpu),
+}}
+for model in models.values():
+    fill_buffer(model, 50_000)
+    model.learn(1500)
+rates = interleaved({{name: (lambda m=m: learn_rate(m, {steps})) for name, m in models.items()}}, {rounds})
+print(json.dumps(rates))
+"""
+
+
+def thread_settings(root: str, steps: int, rounds: int) -> list[Result]:
+    """``learn()`` steps/s, n_envs=1, under each of :data:`THREAD_SETTINGS`, each in a fresh process
+    (thread settings do not reset): StaQ M=300 / DQN and StaQ with its worker thread on / off."""
+    results = []
+    for name, (env_vars, set_threads) in THREAD_SETTINGS.items():
+        env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+        script = _THREADS_SCRIPT.format(root=root, set_threads=set_threads, steps=steps, rounds=rounds)
+        out = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env | env_vars
+        )
+        rates = json.loads(out.stdout.strip().splitlines()[-1])
+        staq, off, dqn = rates["StaQ M=300"], rates["StaQ M=300, worker off"], rates["DQN"]
+        results += [
+            Result(
+                f"learn() steps/s, n_envs=1, {name}: StaQ M=300 / DQN",
+                staq / dqn,
+                0.7,
+                ">=",
+                f"StaQ {staq:.0f} steps/s, DQN {dqn:.0f} steps/s",
+            ),
+            Result(
+                f"learn() steps/s, n_envs=1, {name}: StaQ M=300 worker on / off",
+                staq / off,
+                1.0,
+                ">=",
+                f"on {staq:.0f} steps/s, off {off:.0f} steps/s",
+            ),
+        ]
+    return results
+
+
 # -- 4. memory --------------------------------------------------------------------------------
 _RSS_SCRIPT = """
 import json, sys, torch as th
@@ -392,7 +453,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the issue's figures: 1)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and steps (a smoke run, noisier)")
-    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn memory gpu")
+    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn threads memory gpu")
     parser.add_argument("--out", default=None, help="also write the markdown table (and a .json beside it) here")
     args = parser.parse_args(argv)
 
@@ -401,7 +462,7 @@ def main(argv: list[str] | None = None) -> None:
     warnings.filterwarnings("ignore", message=".*DiscreteHopper-v4 is out of date", category=DeprecationWarning)
     device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
-    sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])
+    sections = set(args.only or ["acting", "update", "learn", "threads", "memory", "gpu"])
     results: list[Result] = []
     header = f"StaQ throughput targets on {machine_description(device, args.threads)}"
     print(header, flush=True)
@@ -410,6 +471,7 @@ def main(argv: list[str] | None = None) -> None:
         ("acting", lambda: acting_vs_bandwidth(device, repeats)),
         ("update", lambda: policy_update_cost(device, max(3, repeats // 4))),
         ("learn", lambda: learn_throughput(device, steps, rounds)),
+        ("threads", lambda: thread_settings(root, steps, rounds) if device.type == "cpu" else []),
         ("memory", lambda: memory(root)),
     ]
     if device.type == "cuda":

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
 import zipfile
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,6 +23,7 @@ from staq_sb3.buffers import LogitsReplayBuffer, LogitsReplayBufferSamples
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
 from staq_sb3.policies import StaQPolicy
 from staq_sb3.stacked import StackedQNet
+from staq_sb3.threads import available_cores, threads_beside_worker, worker_initializer
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
 
@@ -311,13 +311,15 @@ class StaQ(OffPolicyAlgorithm):
     def _use_overlap(self, setting: bool | None) -> bool:
         """``overlap_acting`` or ``overlap_targets``: as set, or by default on CPU with >= 2 cores."""
         if setting is None:
-            return self.device.type == "cpu" and (os.cpu_count() or 1) >= 2
+            return self.device.type == "cpu" and available_cores() >= 2
         return setting
 
     def _worker(self) -> ThreadPoolExecutor:
-        """The worker thread (one, so its jobs run in submission order)."""
+        """The worker thread (one, so its jobs run in submission order), with one intra-op thread."""
         if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="staq-worker")
+            self._executor = ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="staq-worker", initializer=worker_initializer
+            )
         return self._executor
 
     def _worker_idle(self) -> bool:
@@ -504,15 +506,18 @@ class StaQ(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStaQ:
+        # The worker thread and the main thread's intra-op threads share the cores (staq_sb3.threads)
+        beside_worker = self._use_overlap(self.overlap_acting) or self._use_overlap(self.overlap_targets)
         try:
-            return super().learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name,
-                reset_num_timesteps=reset_num_timesteps,
-                progress_bar=progress_bar,
-            )
+            with threads_beside_worker(beside_worker):
+                return super().learn(
+                    total_timesteps=total_timesteps,
+                    callback=callback,
+                    log_interval=log_interval,
+                    tb_log_name=tb_log_name,
+                    reset_num_timesteps=reset_num_timesteps,
+                    progress_bar=progress_bar,
+                )
         finally:
             self._join_acting()
 
