@@ -8,6 +8,15 @@ tail of its stderr; a process killed together with the runner leaves neither. Ei
 not complete: the next invocation moves its directory aside to ``RUN_DIR/attempts/...`` and runs it
 again, so a partial directory can never be mistaken for a result.
 
+**No job outlives its runner, and no two processes share a job directory.** On Linux every zoo process
+is started with a parent-death signal (``prctl(PR_SET_PDEATHSIG, SIGKILL)``): when the process that
+launched it dies, even by ``kill -9``, the kernel kills it. Each job directory holds ``job.lock``, an
+exclusive ``flock`` held by the runner and inherited by the zoo process for as long as the job runs (it
+names the process); :func:`move_aside` takes that lock before moving a directory, waiting at most
+``JOB_LOCK_GRACE_S`` for a dying process, and otherwise refuses (:class:`LockBusy`). The kernel drops a
+``flock`` when the last process holding it exits, so a crash never leaves a lock stuck. :class:`FileLock`
+is also the one-runner-per-run-directory lock of ``benchmark.run`` (``RUN_DIR/.lock``).
+
 **Launchers.** :class:`LocalLauncher` runs each job as its own process on this machine, ``n_jobs`` at a
 time. :class:`RayLauncher` runs each job as a Ray task that executes the same command on whichever node
 Ray picks; ``ray`` is imported only there. Both report to a :class:`Monitor` from the main thread.
@@ -15,6 +24,9 @@ Ray picks; ``ray`` is imported only there. Both report to a :class:`Monitor` fro
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import fcntl
 import hashlib
 import io
 import json
@@ -43,7 +55,9 @@ __all__ = [
     "DONE",
     "FAILED",
     "ExecContext",
+    "FileLock",
     "LocalLauncher",
+    "LockBusy",
     "Monitor",
     "Outcome",
     "RayLauncher",
@@ -53,14 +67,160 @@ __all__ = [
     "job_dir",
     "make_launcher",
     "move_aside",
+    "out_dir_problem",
 ]
 
 DONE = "DONE.json"
 FAILED = "FAILED.json"
 JOB_JSON = "job.json"
+JOB_LOCK = "job.lock"
+JOB_LOCK_GRACE_S = 10.0
 STDERR_TAIL_LINES = 40
 
 Status = Literal["done", "failed", "interrupted"]
+
+
+class LockBusy(RuntimeError):
+    """A :class:`FileLock` is held by another live process.
+
+    :param path: the lock file
+    :param holder: what the holder wrote into it (``pid``, ``host``, ``started_at``, ``command``...);
+        empty if it had not written yet
+    """
+
+    def __init__(self, path: Path, holder: dict[str, Any]) -> None:
+        self.path = Path(path)
+        self.holder = holder
+        super().__init__(f"{self.path} is held by {describe_holder(holder)}")
+
+
+def describe_holder(holder: dict[str, Any]) -> str:
+    """``pid 123 on host h since 2026-...: python -m benchmark.run ...`` (what is known of a lock holder)."""
+    if not holder:
+        return "another process (it has not written its details yet)"
+    text = f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')} since {holder.get('started_at', '?')}"
+    command = holder.get("command")
+    if command:
+        text += ": " + (" ".join(command) if isinstance(command, list) else str(command))
+    return text
+
+
+class FileLock:
+    """An exclusive ``flock`` on ``path``, with a JSON note of who holds it written into the file.
+
+    The kernel releases a ``flock`` when every process holding its file descriptor has exited (a crashed
+    holder never leaves it stuck); a child given :attr:`fd` (``pass_fds``) keeps it held while it lives.
+    The file itself stays in place (removing a lock file races with a process opening it).
+
+    :param path: the lock file (created if missing)
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.fd: int | None = None
+
+    def acquire(self, wait: bool | float = False, note: dict[str, Any] | None = None) -> FileLock:
+        """Take the lock and write ``note`` into the file.
+
+        :param wait: ``False``: fail at once if it is held; ``True``: block until it is free; a number: wait at
+            most that many seconds
+        :raises LockBusy: still held by another process
+        :return: ``self``
+        """
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            if wait is True:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            else:
+                deadline = time.monotonic() + float(wait)
+                while not _try_flock(fd):
+                    if time.monotonic() >= deadline:
+                        raise LockBusy(self.path, _read_note(fd))
+                    time.sleep(0.05)
+        except BaseException:
+            os.close(fd)
+            raise
+        self.fd = fd
+        self.write_note(note or {})
+        return self
+
+    def holder(self) -> dict[str, Any]:
+        """The note of the current holder (``{}`` if none is readable); takes nothing."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
+        except OSError:
+            return {}
+        try:
+            return _read_note(fd)
+        finally:
+            os.close(fd)
+
+    def write_note(self, note: dict[str, Any]) -> None:
+        """Replace the note in the file (the lock must be held)."""
+        assert self.fd is not None, "FileLock.write_note: the lock is not held"
+        data = json.dumps(note, sort_keys=True).encode()
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, data, 0)
+
+    def release(self) -> None:
+        """Drop the lock (a child still holding the descriptor keeps it held)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def __enter__(self) -> FileLock:
+        return self if self.fd is not None else self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def _try_flock(fd: int) -> bool:
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            return False
+        raise
+    return True
+
+
+def _read_note(fd: int) -> dict[str, Any]:
+    try:
+        note = json.loads(os.pread(fd, 1 << 16, 0) or b"{}")
+    except (OSError, ValueError):
+        return {}
+    return note if isinstance(note, dict) else {}
+
+
+def lock_note(**extra: Any) -> dict[str, Any]:
+    """What a lock holder writes: this process' pid, host, start time and command line, plus ``extra``."""
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started_at": _utc_now(),
+        "command": list(getattr(sys, "orig_argv", sys.argv)),
+        **extra,
+    }
+
+
+def out_dir_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be used (created if missing) as a writable output directory, or ``None``.
+
+    Creates nothing: checks that ``path`` is not a file and that it, or its nearest existing ancestor,
+    is a directory this process may write to.
+    """
+    path = Path(os.path.abspath(path))
+    if path.exists() and not path.is_dir():
+        return "it is a file, not a directory"
+    existing = path
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is a file, not a directory"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
 
 
 def job_dir(run_dir: Path, job: Job) -> Path:
@@ -93,21 +253,27 @@ def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def move_aside(run_dir: Path, job: Job) -> Path | None:
+def move_aside(run_dir: Path, job: Job, grace_s: float = JOB_LOCK_GRACE_S) -> Path | None:
     """Move an incomplete (partial or failed) job directory to ``RUN_DIR/attempts/<relpath>/<UTC time>``.
+
+    The directory's ``job.lock`` is taken first: a process still running in it (one that is dying, or
+    one that outlived its runner where there is no parent-death signal) is waited for at most
+    ``grace_s`` seconds, then the directory is left where it is.
 
     :return: where it went, or ``None`` if there was nothing to move
     :raises RuntimeError: if the job is complete (a result is never moved)
+    :raises LockBusy: a live process still holds the job directory
     """
     directory = job_dir(run_dir, job)
     if not directory.exists():
         return None
     if (directory / DONE).is_file():
         raise RuntimeError(f"refusing to move aside the completed job {directory}")
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    target = Path(run_dir) / "attempts" / job.relpath / stamp
-    target.parent.mkdir(parents=True, exist_ok=True)
-    shutil.move(str(directory), str(target))
+    with FileLock(directory / JOB_LOCK).acquire(wait=grace_s):
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+        target = Path(run_dir) / "attempts" / job.relpath / stamp
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(directory), str(target))
     return target
 
 
@@ -191,6 +357,32 @@ def _child_env(ctx: ExecContext) -> dict[str, str]:
     return env
 
 
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent_fn() -> Any:
+    """A ``preexec_fn`` that makes the child get SIGKILL when the launching thread's process dies (Linux).
+
+    ``None`` elsewhere. ``prctl`` is looked up here, in the parent, so the child (forked from a process
+    with threads) only makes one foreign call. The parent's pid is checked after the call: a parent that
+    died before it would otherwise go unnoticed.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def die_with_parent() -> None:
+        prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return die_with_parent
+
+
 def _kill(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
     """Terminate the process group of ``proc`` (SIGTERM, then SIGKILL after ``grace_s``)."""
     if proc.poll() is not None:
@@ -215,7 +407,9 @@ def execute_job(
 ) -> Outcome:
     """Run one job to completion in its directory and write its marker.
 
-    Moves an earlier incomplete attempt aside, writes ``job.json``, runs the zoo command with stdout and
+    Moves an earlier incomplete attempt aside (:func:`move_aside`: never one a live process still holds),
+    takes the new directory's ``job.lock`` (the zoo process inherits it), writes ``job.json``, runs the zoo
+    command (killed with its launcher, see the module docstring) with stdout and
     stderr in ``stdout.log`` / ``stderr.log`` (cwd: the job directory, so stray files stay there), then
     writes ``DONE.json`` (exit 0 and an ``evaluations.npz`` exists) or ``FAILED.json``. Both markers repeat
     ``job.json`` (identity, command, config file and its SHA-256, host, start time) and add the return code,
@@ -226,16 +420,23 @@ def execute_job(
     :param ctx: execution settings
     :param cancel: set it to stop the job (the process group is killed, ``FAILED.json`` says "interrupted")
     :return: the outcome; a job already complete is not re-run and returns ``"done"`` with its recorded data
+    :raises LockBusy: the job's directory is still held by a live process (nothing was touched)
     """
     # Absolute: the zoo command runs with the job directory as cwd, and its -f must not be relative to it
     run_dir = Path(run_dir).resolve()
     directory = job_dir(run_dir, job)
-    done_path = directory / DONE
-    if done_path.is_file():
-        recorded = json.loads(done_path.read_text())
+    if (directory / DONE).is_file():
+        recorded = json.loads((directory / DONE).read_text())
         return Outcome(job, "done", float(recorded.get("wall_time_s", 0.0)), 0, "already complete")
     move_aside(run_dir, job)
     directory.mkdir(parents=True)
+    with FileLock(directory / JOB_LOCK).acquire(note=lock_note()) as lock:
+        return _run_in(job, directory, ctx, lock, cancel)
+
+
+def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel: threading.Event | None) -> Outcome:
+    """Body of :func:`execute_job` in the fresh, locked ``directory``."""
+    done_path = directory / DONE
     python = ctx.python or sys.executable
     conf_file = resolve_conf_file(job.algo, Path(ctx.project_root))
     command = build_command(job, directory / "zoo", python, ctx.entry_point, conf_file, ctx.num_threads)
@@ -263,7 +464,10 @@ def execute_job(
             stdout=out,
             stderr=err,
             start_new_session=True,  # its own process group: killed as a whole on interrupt / time-out
+            pass_fds=(lock.fd,),  # holds job.lock while it lives, even if it outlived this process
+            preexec_fn=_die_with_parent_fn(),
         )
+        lock.write_note(lock_note(pid=proc.pid, runner_pid=os.getpid()))
         try:
             while True:
                 try:
@@ -320,6 +524,10 @@ def _write_failed(directory: Path, record: dict[str, Any], returncode: int | Non
     )
 
 
+def _in_use_message(exc: LockBusy) -> str:
+    return f"its directory is still in use by {describe_holder(exc.holder)}; left in place, not run"
+
+
 class Monitor(Protocol):
     """Receives a launcher's events, always from the main thread."""
 
@@ -355,6 +563,8 @@ class LocalLauncher:
             events.put(("started", job))
             try:
                 outcome = execute_job(job, run_dir, ctx, cancel)
+            except LockBusy as exc:
+                outcome = Outcome(job, "failed", 0.0, None, _in_use_message(exc))
             except Exception as exc:
                 outcome = Outcome(job, "failed", 0.0, None, f"runner error: {exc!r}")
             events.put(("finished", outcome))
@@ -421,7 +631,11 @@ def _ray_execute(
     except OSError:
         shared = False
     if transfer == "shared" or (transfer == "auto" and shared):
-        return {"outcome": execute_job(job, Path(run_dir), exec_ctx).to_dict(), "archive": None}
+        try:
+            outcome = execute_job(job, Path(run_dir), exec_ctx)
+        except LockBusy as exc:
+            outcome = Outcome(job, "failed", 0.0, None, _in_use_message(exc))
+        return {"outcome": outcome.to_dict(), "archive": None}
     with tempfile.TemporaryDirectory(prefix="staq-benchmark-") as tmp:
         outcome = execute_job(job, Path(tmp), exec_ctx)
         archive = _tar_dir(job_dir(Path(tmp), job))
@@ -525,7 +739,10 @@ class RayLauncher:
             return Outcome(job, "failed", 0.0, None, f"ray task failed: {type(exc).__name__}: {exc}")
         outcome = Outcome.from_dict(result["outcome"])
         if result["archive"] is not None:
-            _unpack(result["archive"], run_dir, job)
+            try:
+                _unpack(result["archive"], run_dir, job)
+            except LockBusy as exc:
+                return Outcome(job, "failed", outcome.wall_time_s, outcome.returncode, _in_use_message(exc))
         return outcome
 
 

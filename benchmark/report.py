@@ -18,14 +18,24 @@ an evaluation is the mean over its episodes) and writes, into ``REPORT_DIR`` (de
 - ``report.md``: all tables with links to the plots.
 
 Standard deviations are over seeds, population form (``numpy.std``, ``ddof=0``).
+
+The report appears complete or not at all: it is written into a temporary directory beside ``REPORT_DIR``,
+which then takes ``REPORT_DIR``'s place in one rename (the previous report stays until then; on Linux the
+two are swapped atomically). So ``REPORT_DIR`` is replaced as a whole, and must be new, empty or an earlier
+report: a directory holding anything else is refused.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import math
+import os
+import shutil
+import socket
 import sys
+import uuid
 import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -37,11 +47,12 @@ import numpy as np
 import pandas as pd
 
 from benchmark.grid import Job, env_slug, parse_algo_label
-from benchmark.launchers import DONE, JOB_JSON, find_evaluations
+from benchmark.launchers import DONE, JOB_JSON, find_evaluations, out_dir_problem
 from benchmark.presets import PAPER_ALGOS
 
 __all__ = [
     "PAPER_TABLE2",
+    "ReportDirError",
     "RunRecord",
     "ablation_table",
     "final_table",
@@ -536,29 +547,151 @@ def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.Dat
     return paths
 
 
+#: Every entry a report writes at the top of its directory.
+REPORT_ENTRIES = frozenset(
+    {
+        "report.md",
+        "results.md",
+        "results.csv",
+        "oscillation.md",
+        "oscillation.csv",
+        "oscillation_runs.csv",
+        "ablation_memory.csv",
+        "curves",
+        "stability",
+        "ablation_memory",
+    }
+)
+
+
+class ReportDirError(ValueError):
+    """The report directory cannot be written or replaced.
+
+    :param path: the report directory
+    :param reason: why
+    """
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path, self.reason = Path(path), reason
+        super().__init__(f"out={path} is invalid: {reason}")
+
+
+def check_report_dir(out: Path) -> None:
+    """Refuse a report directory that is a file, cannot be created or written, or holds foreign files.
+
+    :raises ReportDirError: with the reason
+    """
+    out = Path(out)
+    if (problem := out_dir_problem(out)) is not None:
+        raise ReportDirError(out, problem)
+    if out.is_dir():
+        foreign = sorted(set(os.listdir(out)) - REPORT_ENTRIES)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+            raise ReportDirError(
+                out, f"it holds {shown}, which a report does not write; give a new, empty or report directory"
+            )
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise ReportDirError(out, "it is not writable")
+
+
+_RENAME_EXCHANGE = 2  # <linux/fs.h>
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); ``False`` where unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
+
+
+def _staging_prefix(out: Path) -> str:
+    return f".{out.name}.staging-{socket.gethostname()}-"
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Remove staging directories beside ``out`` left by report processes of this host that died."""
+    prefix = _staging_prefix(out)
+    for path in out.parent.glob(f"{prefix}*"):
+        try:
+            pid = int(path.name[len(prefix) :].split("-", 1)[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (ValueError, PermissionError):
+            continue
+
+
+def _install(staging: Path, out: Path) -> None:
+    """Put the complete ``staging`` directory at ``out``, replacing an earlier report only now."""
+    if not out.exists():
+        os.rename(staging, out)
+    elif _exchange(staging, out):  # out is the new report now, staging the previous one
+        shutil.rmtree(staging)
+    else:
+        previous = staging.with_name(staging.name + "-previous")
+        os.rename(out, previous)
+        os.rename(staging, out)
+        shutil.rmtree(previous)
+
+
 def write_report(
     run_dir: Path,
     out: Path | None = None,
     stability_mode: StabilityMode = "centred",
     include_incomplete: bool = False,
 ) -> dict[str, Path | list[Path]]:
-    """Read ``run_dir`` and write every table and plot into ``out`` (default ``run_dir/report``).
+    """Read ``run_dir`` and write every table and plot into ``out`` (default ``run_dir/report``), complete or not at all.
+
+    The report is written into a staging directory beside ``out`` that then replaces ``out`` (see the module
+    docstring): an interrupted or failing call leaves the previous report as it was.
 
     :return: what was written, by kind (``"results_md"``, ``"curves"``...)
     :raises FileNotFoundError: not a run directory
+    :raises ReportDirError: ``out`` is a file, is not writable, or holds files a report does not write
     :raises ValueError: no job with evaluations
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "report"
     records, notes = load_run(run_dir, include_incomplete)
     if not records:
         raise ValueError(f"{run_dir}: no job with evaluations found" + "".join(f"\n  {n}" for n in notes))
+    check_report_dir(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_staging(out)
+        staging = out.parent / f"{_staging_prefix(out)}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        staging.mkdir()  # not mkdtemp: the report gets the usual permissions, not 0700
+    except OSError as exc:
+        raise ReportDirError(out, exc.strerror or str(exc)) from exc
+    try:
+        written = _write_report_into(staging, run_dir, records, notes, stability_mode)
+        _install(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for note in notes:
+        print(f"benchmark.report: note: {note}", file=sys.stderr)
+    return {
+        kind: [out / p.relative_to(staging) for p in value]
+        if isinstance(value, list)
+        else out / value.relative_to(staging)
+        for kind, value in written.items()
+    }
+
+
+def _write_report_into(
+    out: Path, run_dir: Path, records: list[RunRecord], notes: list[str], stability_mode: StabilityMode
+) -> dict[str, Path | list[Path]]:
+    """Every table and plot of ``records`` into the existing directory ``out``; ``notes`` gets the grouping notes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
     groups, group_notes = group_runs(records)
     notes += group_notes
-    out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path | list[Path]] = {}
 
     table = final_table(groups)
@@ -605,8 +738,6 @@ def write_report(
         index += ["\n## Notes\n\n"] + [f"- {note}\n" for note in notes]
     (out / "report.md").write_text("".join(index))
     written["report_md"] = out / "report.md"
-    for note in notes:
-        print(f"benchmark.report: note: {note}", file=sys.stderr)
     return written
 
 
@@ -631,6 +762,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         written = write_report(args.run_dir, args.out, args.stability, args.include_incomplete)
+    except ReportDirError as exc:
+        print(f"benchmark.report: error: --out={exc.path} is invalid: {exc.reason}", file=sys.stderr)
+        return 2
     except (FileNotFoundError, ValueError) as exc:
         print(f"benchmark.report: error: {exc}", file=sys.stderr)
         return 1

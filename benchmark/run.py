@@ -3,8 +3,10 @@
 Each job is one ``python -m staq_sb3.zoo train ...`` process (see :func:`benchmark.grid.build_command`),
 launched locally (``--jobs N`` at a time) or as Ray tasks (``--launcher ray --address auto``). Finished
 jobs (``DONE.json``) are skipped, so re-running the same command resumes an interrupted grid; failed or
-partial jobs are moved aside to ``OUT/attempts/`` and run again. Exit status: 0 when every job of the grid
-is complete, 1 when some failed, 130 when interrupted.
+partial jobs are moved aside to ``OUT/attempts/`` and run again. One runner at a time per ``--out``
+(``OUT/.lock``); a second one exits at once naming the holder, or waits for it with ``--wait-lock``.
+Exit status: 0 when every job of the grid is complete, 1 when some failed, 2 on a bad command line or
+``--out``, 75 when another runner holds ``--out``, 130 when interrupted.
 
 Examples::
 
@@ -44,14 +46,22 @@ from benchmark.grid import (
 from benchmark.launchers import (
     FAILED,
     ExecContext,
+    FileLock,
+    LockBusy,
     Outcome,
+    describe_holder,
     is_complete,
     job_dir,
+    lock_note,
     make_launcher,
+    out_dir_problem,
 )
 from benchmark.presets import PRESETS, get_preset
 
 __all__ = ["ProgressDisplay", "default_n_jobs", "main", "parse_args", "plan_jobs", "run_jobs"]
+
+RUN_LOCK = ".lock"
+EXIT_BUSY = 75  # sysexits.h EX_TEMPFAIL: another runner holds --out; try again later
 
 
 def default_n_jobs() -> int:
@@ -240,13 +250,33 @@ def run_jobs(
     ctx: ExecContext,
     skip_failed: bool = False,
     live: bool | None = None,
+    wait_lock: bool = False,
 ) -> tuple[list[Outcome], list[Job]]:
     """Run the incomplete jobs of ``jobs`` with ``launcher``; complete ones are skipped.
 
+    Holds ``out/.lock`` throughout (see :class:`benchmark.launchers.FileLock`): one runner per run directory.
+
     :param skip_failed: also skip jobs whose last attempt left ``FAILED.json``
+    :param wait_lock: if another runner holds ``out``, wait for it to end instead of raising
     :return: ``(outcomes of the jobs run now, jobs skipped as complete)``
+    :raises LockBusy: another runner holds ``out`` (and ``wait_lock`` is false)
     """
     out.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(out / RUN_LOCK)
+    try:
+        lock.acquire(note=lock_note())
+    except LockBusy as exc:
+        if not wait_lock:
+            raise
+        print(f"benchmark.run: waiting for the runner that holds {out}: {describe_holder(exc.holder)}", flush=True)
+        lock.acquire(wait=True, note=lock_note())
+    with lock:
+        return _run_locked(jobs, out, launcher, ctx, skip_failed, live)
+
+
+def _run_locked(
+    jobs: Sequence[Job], out: Path, launcher: Any, ctx: ExecContext, skip_failed: bool, live: bool | None
+) -> tuple[list[Outcome], list[Job]]:
     complete = [job for job in jobs if is_complete(out, job)]
     todo = [job for job in jobs if not is_complete(out, job)]
     if skip_failed:
@@ -305,7 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--list-presets", action="store_true", help="print the presets and exit")
 
     run = parser.add_argument_group("execution")
-    run.add_argument("--out", type=Path, help="run directory (created; re-use it to resume)")
+    run.add_argument("--out", type=Path, help="run directory (created; re-use it to resume; one runner at a time)")
+    run.add_argument(
+        "--wait-lock", action="store_true", help="if another runner holds --out, wait for it (default: exit 75)"
+    )
     run.add_argument("--jobs", type=int, help=f"concurrent jobs (local default: cores = {default_n_jobs()})")
     run.add_argument("--launcher", choices=("local", "ray"), default="local", help="where jobs run (default: local)")
     run.add_argument("--address", default=None, help="Ray address: auto, ray://HOST:10001 (default: local Ray)")
@@ -347,6 +380,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             for scope, values in preset.overrides.items():
                 print(f"{'':20s}{scope}: " + " ".join(f"{k}:{v}" for k, v in values.items()))
         return 0
+    out: Path = args.out
+    if (problem := out_dir_problem(out)) is not None:
+        print(f"benchmark.run: error: --out={out} is invalid: {problem}", file=sys.stderr)
+        return 2
     try:
         jobs = plan_jobs(args)
     except ValueError as exc:
@@ -359,7 +396,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
     ctx = ExecContext(entry_point=entry_point, num_threads=args.num_threads, timeout_s=args.job_timeout)
-    out: Path = args.out
     if args.dry_run:
         for job in jobs:
             state = "complete" if is_complete(out, job) else "to run"
@@ -373,9 +409,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     launcher = make_launcher(
         args.launcher, n_jobs, args.address, args.ray_transfer, explicit_jobs=args.jobs is not None
     )
-    _install_sigterm_handler()
     try:
-        outcomes, complete = run_jobs(jobs, out, launcher, ctx, args.skip_failed, live=False if args.no_live else None)
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # passed out_dir_problem, failed all the same (a race, a full disk...)
+        print(f"benchmark.run: error: --out={out} is invalid: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    _install_sigterm_handler()
+    live = False if args.no_live else None
+    try:
+        outcomes, complete = run_jobs(jobs, out, launcher, ctx, args.skip_failed, live, args.wait_lock)
+    except LockBusy as exc:
+        print(
+            f"benchmark.run: error: {out} is in use by another runner, {describe_holder(exc.holder)} "
+            "(wait for it with --wait-lock)",
+            file=sys.stderr,
+        )
+        return EXIT_BUSY
     except KeyboardInterrupt:
         message = "interrupted; running jobs were stopped. Re-run the same command to resume."
         print(f"\nbenchmark.run: {message}", file=sys.stderr)

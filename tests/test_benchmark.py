@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -25,10 +26,14 @@ from benchmark.grid import Job, build_command, expand_grid, parse_algo_label
 from benchmark.launchers import (
     DONE,
     FAILED,
+    JOB_LOCK,
     ExecContext,
     LocalLauncher,
+    LockBusy,
+    execute_job,
     is_complete,
     job_dir,
+    move_aside,
 )
 from benchmark.presets import PAPER_ENVS, get_preset
 
@@ -54,7 +59,7 @@ FAKE_ZOO = textwrap.dedent(
         print("boom: failing on purpose", file=sys.stderr)
         sys.exit(3)
     if args.env == "Slow-v0":
-        time.sleep(120)
+        time.sleep(float(os.environ.get("FAKEZOO_SLOW_S", "120")))
     save = os.path.join(args.f, args.algo, args.env.replace("/", "-") + "_1")
     os.makedirs(save, exist_ok=True)
     t = np.arange(args.eval_freq, args.n + 1, args.eval_freq)
@@ -280,6 +285,186 @@ def test_interrupting_the_runner_kills_running_jobs_and_leaves_no_done_marker(tm
     assert not list((out / "jobs").glob(f"**/{DONE}"))
     reasons = [json.loads(p.read_text())["reason"] for p in (out / "jobs").glob(f"**/{FAILED}")]
     assert reasons and all("interrupted" in r for r in reasons)
+
+
+@pytest.fixture
+def reaper(fakezoo: Path):  # type: ignore[no-untyped-def]
+    """Processes a test starts: ``reaper.append(popen)``; at teardown they, and every fake zoo launch, get SIGKILL."""
+    started: list[subprocess.Popen[bytes]] = []
+    yield started
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+    for line in _launches(fakezoo):
+        try:
+            os.kill(int(line.split()[-1]), signal.SIGKILL)
+        except (ProcessLookupError, ValueError):
+            pass
+
+
+def _start_runner(out: Path, envs: list[str], *extra: str, slow_s: float = 120.0) -> subprocess.Popen[bytes]:
+    """``python -m benchmark.run`` on the fake grid, in a new process (SIGINT at its default)."""
+    cmd = [sys.executable, "-m", "benchmark.run", *_fake_args(out, envs, *extra)]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ["PYTHONPATH"]]),
+        "FAKEZOO_SLOW_S": str(slow_s),
+    }
+    return subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
+def _wait_for_launches(counter: Path, n: int, runner: subprocess.Popen[bytes] | None = None) -> list[int]:
+    deadline = time.monotonic() + 60
+    while len(_launches(counter)) < n and time.monotonic() < deadline:
+        assert runner is None or runner.poll() is None, runner.communicate()
+        time.sleep(0.1)
+    assert len(_launches(counter)) >= n
+    return [int(line.split()[-1]) for line in _launches(counter)]
+
+
+def _is_alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_kill_9_of_the_runner_kills_its_jobs_and_a_rerun_resumes_at_once(
+    tmp_path: Path, fakezoo: Path, reaper: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "run"
+    runner = _start_runner(out, ["Slow-v0"])
+    reaper.append(runner)
+    first = _wait_for_launches(fakezoo, 2, runner)
+    runner.kill()  # SIGKILL: no handler runs, only the kernel can stop the jobs
+    runner.wait(timeout=30)
+    for pid in first:
+        _assert_dead(pid)
+
+    monkeypatch.setenv("FAKEZOO_SLOW_S", "0")
+    assert bench_run.main(_fake_args(out, ["Slow-v0"])) == 0, "the dead runner's locks must not be stuck"
+    markers = sorted((out / "jobs").glob(f"**/{DONE}"))
+    assert len(markers) == 4 and not list((out / "jobs").glob(f"**/{FAILED}"))
+    rerun = {int(line.split()[-1]) for line in _launches(fakezoo)[2:]}
+    for marker in markers:  # every job folder belongs to a process of the rerun
+        assert json.loads((marker.parent / JOB_LOCK).read_text())["pid"] in rerun
+    assert len(list((out / "attempts").glob("*/*/*/*"))) == 2, "the killed jobs' folders were moved aside"
+
+
+def test_a_job_directory_held_by_a_live_process_is_never_moved_aside_nor_rerun(
+    tmp_path: Path, fakezoo: Path, reaper: list
+) -> None:
+    out = tmp_path / "run"
+    job = Job.make("ppo", "Slow-v0", 0, 300, 100, 2)
+    cancel = threading.Event()
+    worker = threading.Thread(target=execute_job, args=(job, out, ExecContext("fakezoo"), cancel))
+    worker.start()
+    try:
+        (pid,) = _wait_for_launches(fakezoo, 1)
+        with pytest.raises(LockBusy) as busy:
+            move_aside(out, job, grace_s=0.5)
+        assert busy.value.holder["pid"] == pid
+        assert (job_dir(out, job) / "job.json").is_file() and not (out / "attempts").exists()
+        (outcome,) = LocalLauncher(1).run([job], out, ExecContext("fakezoo"), _NullMonitor())
+        assert outcome.status == "failed" and f"pid {pid}" in outcome.message and "in use" in outcome.message
+        assert len(_launches(fakezoo)) == 1 and _is_alive(pid)
+    finally:
+        cancel.set()
+        worker.join(timeout=60)
+    _assert_dead(pid)
+    assert move_aside(out, job, grace_s=0.0) is not None, "a directory nobody holds is moved aside"
+
+
+def test_a_second_runner_on_the_same_out_exits_at_once_naming_the_first_or_waits_with_wait_lock(
+    tmp_path: Path, fakezoo: Path, reaper: list
+) -> None:
+    out = tmp_path / "run"
+    first = _start_runner(out, ["Slow-v0"])
+    reaper.append(first)
+    pids = _wait_for_launches(fakezoo, 2, first)
+
+    second = _start_runner(out, ["Slow-v0"])
+    reaper.append(second)
+    _, err = second.communicate(timeout=30)
+    assert second.returncode == bench_run.EXIT_BUSY, err.decode()
+    (line,) = err.decode().strip().splitlines()
+    assert f"pid {first.pid} on host" in line and "benchmark.run" in line and "--wait-lock" in line
+    assert len(_launches(fakezoo)) == 2 and all(_is_alive(pid) for pid in pids), "the first runner is untouched"
+
+    waiting = _start_runner(out, ["Slow-v0"], "--wait-lock", slow_s=0)
+    reaper.append(waiting)
+    deadline = time.monotonic() + 30
+    while b"waiting for the runner" not in waiting.stdout.peek() and time.monotonic() < deadline:  # type: ignore[union-attr]
+        time.sleep(0.1)
+    assert len(_launches(fakezoo)) == 2, "the waiting runner starts nothing while the first holds --out"
+    first.send_signal(signal.SIGINT)
+    assert first.wait(timeout=60) == 130
+    output = waiting.communicate(timeout=60)
+    assert waiting.returncode == 0, output
+    jobs = [p for p in (out / "jobs").glob("*/*/*") if p.is_dir()]
+    assert len(jobs) == 4 and all((p / DONE).is_file() and not (p / FAILED).exists() for p in jobs)
+
+
+@pytest.mark.parametrize("cli", ["run", "report"])
+@pytest.mark.parametrize("kind", ["file", "under-a-file", "read-only"])
+def test_out_that_is_a_file_or_unwritable_is_a_one_line_error_with_status_2(
+    tmp_path: Path, hand_made_run: Path, cli: str, kind: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "a-file").write_text("not a directory")
+    bad = {"file": tmp_path / "a-file", "under-a-file": tmp_path / "a-file" / "sub", "read-only": Path("/proc/x")}
+    if cli == "run":
+        argv = ["--algos", "ppo", "--envs", "CartPole-v1", "--steps", "300", "--out", str(bad[kind]), "--no-live"]
+        status = bench_run.main(argv)
+    else:
+        status = report.main([str(hand_made_run), "--out", str(bad[kind])])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1, err
+    assert f"--out={bad[kind]} is invalid: " in err[0]
+    assert (tmp_path / "a-file").read_text() == "not a directory"
+
+
+def _snapshot(directory: Path) -> dict[str, bytes]:
+    return {p.relative_to(directory).as_posix(): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_it(hand_made_run: Path) -> None:
+    target = hand_made_run / "report"
+    report.write_report(hand_made_run)
+    before = _snapshot(target)
+    assert "report.md" in before and "curves/all.png" in before
+    _write_run(hand_made_run, "trpo", "Acrobot-v1", 0, [100, 200, 300], [-500, -300, -100])
+    kill_midway = (
+        "import os, signal, sys; from benchmark import report; "
+        "report.write_stability = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL); "
+        "report.main([sys.argv[1]])"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    killed = subprocess.run([sys.executable, "-c", kill_midway, str(hand_made_run)], env=env, capture_output=True)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()
+    assert _snapshot(target) == before, "the previous report must be untouched"
+
+    written = report.write_report(hand_made_run)
+    assert "Acrobot-v1" in Path(written["results_md"]).read_text()
+    assert (target / "curves" / "Acrobot-v1.png").is_file()
+    assert sorted(p.name for p in hand_made_run.iterdir()) == ["jobs", "report"], "no staging left"
+
+
+def test_the_report_refuses_to_replace_a_directory_it_did_not_write(
+    hand_made_run: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = sorted(p.relative_to(hand_made_run) for p in hand_made_run.rglob("*"))
+    assert report.main([str(hand_made_run), "--out", str(hand_made_run)]) == 2
+    assert "jobs, which a report does not write" in capsys.readouterr().err
+    assert sorted(p.relative_to(hand_made_run) for p in hand_made_run.rglob("*")) == before
 
 
 class _NullMonitor:
