@@ -43,6 +43,13 @@ Hyperparameter search (Optuna): ``-optimize`` samples with :func:`sample_staq_pa
 A finished study is reused with ``--storage S --study-name NAME --trial-id N`` (trains with
 trial N's params; RL-Zoo ignores ``--trial-id 0``), or from Python with
 :func:`load_trial_hyperparams`: ``StaQ("MlpPolicy", env, **load_trial_hyperparams(S, NAME))``.
+Both go through :func:`select_trial`: a trial that is not COMPLETE (failed, pruned, running) or
+an id the study does not have is refused with the study's valid ids.
+
+The training budget ``-n`` bounds the sampled ``policy_update_interval``: StaQ's first policy
+update comes ``learning_starts + policy_update_interval`` steps into training, so the sampler
+clamps the interval's range to at most ``n_timesteps - learning_starts`` (with a warning) and
+refuses a budget that leaves no room for any update (see :func:`sample_staq_params`).
 
 This module imports neither rl_zoo3 nor optuna at import time.
 """
@@ -52,6 +59,7 @@ from __future__ import annotations
 import functools
 import importlib
 import inspect
+import operator
 import os
 import sys
 import warnings
@@ -91,6 +99,16 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
       SAC-like, paper App. F); the weight-corrected memory bound (SPEC Sec. 2) is M > ~265 for
       gamma = 0.99, beta = 0.95, so the range covers far below and beyond it.
     - ``policy_update_interval`` [1000, 10000] log: paper 5000 environment steps per iteration.
+      **Clamped to the budget:** when the trial knows its budget (user attributes
+      ``n_timesteps`` and ``learning_starts``, which the patched RL-Zoo objective sets from
+      ``-n`` and the config), the range is capped at ``n_timesteps - learning_starts`` (its lower
+      end too, if needed), so every trial makes at least one policy update; a warning says so.
+      A budget at or below ``learning_starts + 1`` is refused (ValueError). Why clamp rather than
+      only warn: RL-Zoo users shrink ``-n`` for quick searches (``-n 5000`` in the README) and
+      expect each trial's score to measure learning; a trial without a policy update scores
+      the initial uniform policy, which is noise to TPE and a wasted trial (about 40% of them
+      at ``-n 5000``, all of them at ``-n 1000``). With a budget of ``learning_starts + 10000``
+      or more the paper's range is used unchanged.
     - ``reward_scale`` c [0.3, 300] log: paper 10 (Classic), 1 (Hopper), 200 (MinAtar); it sets
       how large Q is relative to the entropy weight.
 
@@ -100,6 +118,7 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     :param additional_args: RL-Zoo's extra arguments (unused: no HER for StaQ).
     :return: StaQ constructor kwargs.
     """
+    interval_low, interval_high = _policy_update_interval_range(trial, 1000, 10000)
     params = {
         "learning_rate": trial.suggest_float("learning_rate", 3e-5, 1e-3, log=True),
         "kl_weight": trial.suggest_float("kl_weight", 1.0, 100.0, log=True),
@@ -107,12 +126,48 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
         "ent_weight_final_ratio": trial.suggest_float("ent_weight_final_ratio", 0.05, 1.0, log=True),
         "epsilon": trial.suggest_float("epsilon", 0.005, 0.3, log=True),
         "memory_size": trial.suggest_int("memory_size", 1, 500, log=True),
-        "policy_update_interval": trial.suggest_int("policy_update_interval", 1000, 10000, log=True),
+        "policy_update_interval": trial.suggest_int("policy_update_interval", interval_low, interval_high, log=True),
         "reward_scale": trial.suggest_float("reward_scale", 0.3, 300.0, log=True),
     }
     hyperparams = convert_staq_params(params)
     trial.set_user_attr("ent_weight_final", hyperparams["ent_weight_final"])
     return hyperparams
+
+
+#: Trial user attributes that tell the samplers the training budget (set by the patched
+#: ``ExperimentManager.objective``; set them yourself when calling a sampler from your own loop).
+BUDGET_ATTRS = ("n_timesteps", "learning_starts")
+
+
+def _policy_update_interval_range(trial: optuna.Trial, low: int, high: int) -> tuple[int, int]:
+    """``[low, high]`` capped so that ``learning_starts + interval <= n_timesteps`` (see the sampler)."""
+    n_timesteps = trial.user_attrs.get("n_timesteps")
+    if n_timesteps is None:
+        return low, high
+    learning_starts = int(trial.user_attrs.get("learning_starts", _staq_default("learning_starts")))
+    room = int(n_timesteps) - learning_starts
+    if room < 1:
+        raise ValueError(
+            f"n_timesteps={n_timesteps} is invalid: StaQ's first policy update comes after "
+            f"learning_starts={learning_starts} + policy_update_interval (>= 1) steps; give -n > "
+            f"{learning_starts + 1} (or lower learning_starts), or no trial ever updates its policy"
+        )
+    if room >= high:
+        return low, high
+    warnings.warn(
+        f"staq_sb3: policy_update_interval is sampled in [{min(low, room)}, {room}] instead of "
+        f"[{low}, {high}] so that every trial makes a policy update within n_timesteps={n_timesteps} "
+        f"(learning_starts={learning_starts})",
+        UserWarning,
+        stacklevel=3,
+    )
+    return min(low, room), room
+
+
+def _staq_default(name: str) -> Any:
+    from staq_sb3.staq import StaQ
+
+    return inspect.signature(StaQ.__init__).parameters[name].default
 
 
 def convert_staq_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
@@ -272,6 +327,31 @@ def _patch_exp_manager(module: Any, strict: bool) -> None:
     setattr(__init__, _WRAPPED_MARK, True)
     manager.__init__ = __init__
 
+    original_objective = manager.objective
+
+    @functools.wraps(original_objective)
+    def objective(self: Any, trial: optuna.Trial) -> float:
+        if self.algo in ZOO_ALGOS:  # tell our samplers the budget (RL-Zoo's sampler signature has none)
+            trial.set_user_attr("n_timesteps", int(self.n_timesteps))
+            if "learning_starts" in self._hyperparams:
+                trial.set_user_attr("learning_starts", int(self._hyperparams["learning_starts"]))
+        return original_objective(self, trial)
+
+    manager.objective = objective
+
+    original_load_trial = manager.load_trial
+
+    @functools.wraps(original_load_trial)
+    def load_trial(
+        self: Any, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True
+    ) -> dict[str, Any]:
+        if self.algo not in ZOO_ALGOS:
+            return original_load_trial(self, storage, study_name, trial_id, convert)
+        params = select_trial(_load_study(storage, study_name), trial_id).params
+        return ZOO_ALGOS[self.algo].converter(params) if convert else params
+
+    manager.load_trial = load_trial
+
 
 _PATCHES: dict[str, Callable[[Any, bool], None]] = {
     "rl_zoo3.utils": _patch_utils,
@@ -297,6 +377,59 @@ def register() -> None:
         patch_module(name, importlib.import_module(name))
 
 
+def _load_study(storage: str, study_name: str) -> optuna.Study:
+    """The study named ``study_name`` in ``storage`` (a journal ``*.log`` file or an RDB URL), as RL-Zoo opens it."""
+    import optuna
+
+    if storage.endswith(".log"):
+        backend = optuna.storages.journal.JournalFileBackend(storage)
+        optuna_storage: Any = optuna.storages.JournalStorage(backend)
+    else:
+        optuna_storage = storage
+    return optuna.load_study(storage=optuna_storage, study_name=study_name)
+
+
+def select_trial(study: optuna.Study, trial_id: int | None = None) -> optuna.trial.FrozenTrial:
+    """Trial ``trial_id`` of ``study`` (its number, the index into ``study.trials``), or the best one.
+
+    :raises ValueError: ``trial_id`` is not one of the study's trials, the trial is not COMPLETE
+        (failed, pruned, still running: its params did not finish a training), or no trial is
+        complete; the message lists the study's trial numbers and its complete ones
+    """
+    from optuna.trial import TrialState
+
+    trials = study.get_trials(deepcopy=False)
+    complete = [t.number for t in trials if t.state == TrialState.COMPLETE]
+    valid = f"study {study.study_name!r} has trials {_ranges([t.number for t in trials]) or 'none'}"
+    valid += f", complete: {_ranges(complete) or 'none'}"
+    if trial_id is None:
+        if not complete:
+            raise ValueError(f"no best trial: {valid}")
+        return study.best_trial
+    numbers = {t.number: t for t in trials}
+    try:
+        number = None if isinstance(trial_id, bool) else operator.index(trial_id)  # ints, numpy ints
+    except TypeError:
+        number = None
+    if number not in numbers:
+        raise ValueError(f"trial_id={trial_id!r} is invalid: {valid}")
+    trial = numbers[number]
+    if trial.state != TrialState.COMPLETE:
+        raise ValueError(f"trial_id={number} is invalid: trial {number} is {trial.state.name}, not COMPLETE; {valid}")
+    return trial
+
+
+def _ranges(numbers: list[int]) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
+    spans: list[list[int]] = []
+    for n in sorted(numbers):
+        if spans and n == spans[-1][1] + 1:
+            spans[-1][1] = n
+        else:
+            spans.append([n, n])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in spans)
+
+
 def load_trial_hyperparams(
     storage: str, study_name: str, algo: str = "staq", trial_id: int | None = None
 ) -> dict[str, Any]:
@@ -305,18 +438,12 @@ def load_trial_hyperparams(
     :param storage: what was given as ``--storage``: a journal ``*.log`` file or an RDB URL.
     :param study_name: the ``--study-name``.
     :param algo: which converter to apply (a key of :data:`ZOO_ALGOS`).
-    :param trial_id: index into ``study.trials``; ``None`` for the best trial.
+    :param trial_id: the trial's number (its index into ``study.trials``); ``None`` for the best trial.
+    :raises ValueError: an unknown ``algo``, or a trial :func:`select_trial` refuses
     """
-    import optuna
-
-    if storage.endswith(".log"):
-        backend = optuna.storages.journal.JournalFileBackend(storage)
-        optuna_storage: Any = optuna.storages.JournalStorage(backend)
-    else:
-        optuna_storage = storage
-    study = optuna.load_study(storage=optuna_storage, study_name=study_name)
-    trial = study.best_trial if trial_id is None else study.trials[trial_id]
-    return ZOO_ALGOS[algo].converter(trial.params)
+    if algo not in ZOO_ALGOS:
+        raise ValueError(f"algo={algo!r} is invalid: expected one of {', '.join(ZOO_ALGOS)}")
+    return ZOO_ALGOS[algo].converter(select_trial(_load_study(storage, study_name), trial_id).params)
 
 
 # ------------------------------------------------------------------------------

@@ -306,6 +306,115 @@ def test_sampled_params_are_constructor_kwargs_and_converting_trial_params_gives
         study.tell(trial, 0.0)
 
 
+def _intervals(budget: dict[str, int], n: int = 40) -> list[int]:
+    """``policy_update_interval`` of ``n`` random trials whose user attributes hold ``budget``."""
+    import optuna
+
+    from staq_sb3.zoo import sample_staq_params
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    intervals = []
+    for _ in range(n):
+        trial = study.ask()
+        for key, value in budget.items():
+            trial.set_user_attr(key, value)
+        intervals.append(sample_staq_params(trial, 0, 1, {})["policy_update_interval"])
+        study.tell(trial, 0.0)
+    return intervals
+
+
+def test_the_staq_sampler_clamps_policy_update_interval_so_every_trial_updates_its_policy() -> None:
+    # -n 5000, learning_starts 1000: the first update needs interval <= 4000 (paper range [1000, 10000])
+    with pytest.warns(UserWarning, match=r"policy_update_interval is sampled in \[1000, 4000\]"):
+        clamped = _intervals({"n_timesteps": 5000, "learning_starts": 1000})
+    assert all(1000 <= i <= 4000 for i in clamped)
+    with pytest.warns(UserWarning, match=r"\[500, 500\]"):  # below the paper's range: its lower end moves too
+        assert _intervals({"n_timesteps": 1500, "learning_starts": 1000}, n=3) == [500, 500, 500]
+    full = _intervals({"n_timesteps": 50_000, "learning_starts": 1000})  # room for the paper's range
+    assert all(1000 <= i <= 10_000 for i in full) and max(full) > 4000
+    assert max(_intervals({})) > 4000  # no budget known (a hand-written Optuna loop): the paper's range
+    for budget in ({"n_timesteps": 1000, "learning_starts": 1000}, {"n_timesteps": 1000}):  # default 1000
+        with pytest.raises(ValueError, match=r"n_timesteps=1000 is invalid: .*learning_starts=1000"):
+            _intervals(budget, n=1)
+
+
+def test_rl_zoo_objective_tells_the_staq_sampler_its_budget(tmp_path: Path) -> None:
+    import optuna
+
+    from staq_sb3 import zoo
+
+    zoo.register()
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    manager = ExperimentManager(argparse.Namespace(), "staq", "CartPole-v1", str(tmp_path), n_timesteps=1000)
+    manager._hyperparams = {"learning_starts": 1000}  # what setup_experiment leaves from the yml
+    trial = optuna.create_study().ask()
+    with pytest.raises(ValueError, match=r"n_timesteps=1000 is invalid"):  # before any env is built
+        manager.objective(trial)
+    assert trial.user_attrs == {"n_timesteps": 1000, "learning_starts": 1000}
+
+
+@pytest.fixture
+def study_with_every_state(tmp_path: Path) -> tuple[str, dict]:
+    """A sqlite study ``s`` whose trials 0-4 are COMPLETE, FAIL, PRUNED, RUNNING, COMPLETE; and trial 4's kwargs."""
+    import optuna
+
+    from staq_sb3.zoo import sample_staq_params
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(storage=storage, study_name="s", direction="maximize")
+    states = [
+        optuna.trial.TrialState.COMPLETE,
+        optuna.trial.TrialState.FAIL,
+        optuna.trial.TrialState.PRUNED,
+        None,  # still running
+        optuna.trial.TrialState.COMPLETE,
+    ]
+    kwargs = {}
+    for number, state in enumerate(states):
+        trial = study.ask()
+        kwargs[number] = sample_staq_params(trial, 0, 1, {})
+        if state is not None:
+            study.tell(trial, float(number) if state == optuna.trial.TrialState.COMPLETE else None, state=state)
+    return storage, kwargs
+
+
+def test_load_trial_hyperparams_refuses_a_trial_that_is_not_complete_and_an_unknown_id(
+    study_with_every_state: tuple[str, dict],
+) -> None:
+    from staq_sb3.zoo import load_trial_hyperparams
+
+    storage, kwargs = study_with_every_state
+    assert load_trial_hyperparams(storage, "s", "staq", trial_id=0) == kwargs[0]
+    assert load_trial_hyperparams(storage, "s", "staq") == kwargs[4]  # the best
+    valid = "study 's' has trials 0-4, complete: 0, 4"
+    for number, state in ((1, "FAIL"), (2, "PRUNED"), (3, "RUNNING")):
+        with pytest.raises(
+            ValueError, match=rf"trial_id={number} is invalid: trial {number} is {state}, not COMPLETE; {valid}"
+        ):
+            load_trial_hyperparams(storage, "s", "staq", trial_id=number)
+    for bad in (5, -1, True, "1", 1.0):
+        with pytest.raises(ValueError, match=rf"trial_id={bad!r} is invalid: {valid}"):
+            load_trial_hyperparams(storage, "s", "staq", trial_id=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="algo='dqn' is invalid"):
+        load_trial_hyperparams(storage, "s", "dqn")
+
+
+def test_rl_zoo_trial_id_goes_through_the_same_check(study_with_every_state: tuple[str, dict], tmp_path: Path) -> None:
+    from staq_sb3 import zoo
+
+    zoo.register()
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    storage, kwargs = study_with_every_state
+    manager = ExperimentManager(argparse.Namespace(), "staq", "CartPole-v1", str(tmp_path))
+    assert manager.load_trial(storage, "s", 4) == kwargs[4]
+    with pytest.raises(ValueError, match="trial 1 is FAIL, not COMPLETE"):
+        manager.load_trial(storage, "s", 1)
+
+
 # ------------------------------------------------------------------------------
 # RL-Zoo's commands, end to end (fresh processes)
 # ------------------------------------------------------------------------------
@@ -383,10 +492,11 @@ def test_optuna_study_in_a_journal_file_then_best_trial_builds_a_valid_model(tmp
 
 def test_optuna_study_in_sqlite_then_training_reuses_a_trial(tmp_path: Path) -> None:
     storage = f"sqlite:///{tmp_path / 'study.db'}"
+    no_pruner = [arg if arg != "median" else "none" for arg in OPTIMIZE]  # trial 1 completes: it can be reused
     args = train_args(
         "staq",
         "CartPole-v1",
-        *OPTIMIZE,
+        *no_pruner,
         "--storage",
         storage,
         "--study-name",
