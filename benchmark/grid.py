@@ -6,8 +6,10 @@ step budget, the evaluation protocol, and the ``--hyperparams`` overrides it add
 Its identity maps to a deterministic directory under a run's ``jobs/`` folder::
 
     RUN_DIR/
+      .lock                                               # held by the running benchmark.run (flock)
       invocations.jsonl                                   # one line per benchmark.run invocation
       jobs/<env-slug>/<label>/seed-<S>_steps-<N>_<hash8>/  # one per job
+        job.lock                                          # held while a process runs the job (flock)
         job.json                                          # identity + command (written at start)
         stdout.log, stderr.log                            # the zoo process' output
         zoo/<algo>/<env-slug>_1/evaluations.npz           # RL-Zoo's EvalCallback (``-f zoo``)
