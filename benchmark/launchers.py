@@ -253,12 +253,12 @@ def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def move_aside(run_dir: Path, job: Job, grace_s: float = JOB_LOCK_GRACE_S) -> Path | None:
+def move_aside(run_dir: Path, job: Job, grace_s: float | None = None) -> Path | None:
     """Move an incomplete (partial or failed) job directory to ``RUN_DIR/attempts/<relpath>/<UTC time>``.
 
     The directory's ``job.lock`` is taken first: a process still running in it (one that is dying, or
     one that outlived its runner where there is no parent-death signal) is waited for at most
-    ``grace_s`` seconds, then the directory is left where it is.
+    ``grace_s`` seconds (default ``JOB_LOCK_GRACE_S``), then the directory is left where it is.
 
     :return: where it went, or ``None`` if there was nothing to move
     :raises RuntimeError: if the job is complete (a result is never moved)
@@ -269,7 +269,7 @@ def move_aside(run_dir: Path, job: Job, grace_s: float = JOB_LOCK_GRACE_S) -> Pa
         return None
     if (directory / DONE).is_file():
         raise RuntimeError(f"refusing to move aside the completed job {directory}")
-    with FileLock(directory / JOB_LOCK).acquire(wait=grace_s):
+    with FileLock(directory / JOB_LOCK).acquire(wait=JOB_LOCK_GRACE_S if grace_s is None else grace_s):
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
         target = Path(run_dir) / "attempts" / job.relpath / stamp
         target.parent.mkdir(parents=True, exist_ok=True)

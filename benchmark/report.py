@@ -656,6 +656,8 @@ def write_report(
     """
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "report"
+    if out.is_symlink():  # replace the directory it points to, not the link
+        out = out.resolve()
     records, notes = load_run(run_dir, include_incomplete)
     if not records:
         raise ValueError(f"{run_dir}: no job with evaluations found" + "".join(f"\n  {n}" for n in notes))

@@ -297,9 +297,11 @@ def reaper(fakezoo: Path):  # type: ignore[no-untyped-def]
             proc.kill()
         proc.wait(timeout=30)
     for line in _launches(fakezoo):
-        try:
-            os.kill(int(line.split()[-1]), signal.SIGKILL)
-        except (ProcessLookupError, ValueError):
+        pid = int(line.split()[-1])
+        try:  # only if that pid is still a fake zoo process (never a process that reused the number)
+            if b"fakezoo" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                os.kill(pid, signal.SIGKILL)
+        except (OSError, ValueError):
             pass
 
 
@@ -361,8 +363,9 @@ def test_kill_9_of_the_runner_kills_its_jobs_and_a_rerun_resumes_at_once(
 
 
 def test_a_job_directory_held_by_a_live_process_is_never_moved_aside_nor_rerun(
-    tmp_path: Path, fakezoo: Path, reaper: list
+    tmp_path: Path, fakezoo: Path, reaper: list, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr("benchmark.launchers.JOB_LOCK_GRACE_S", 0.5)  # how long a rerun waits for a dying job
     out = tmp_path / "run"
     job = Job.make("ppo", "Slow-v0", 0, 300, 100, 2)
     cancel = threading.Event()
@@ -436,26 +439,29 @@ def _snapshot(directory: Path) -> dict[str, bytes]:
     return {p.relative_to(directory).as_posix(): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_it(hand_made_run: Path) -> None:
-    target = hand_made_run / "report"
-    report.write_report(hand_made_run)
+def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_it(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    _write_run(run_dir, "staq", "CartPole-v1", 0, [100, 200, 300], [10, 20, 30])
+    target = run_dir / "report"
+    report.write_report(run_dir)
     before = _snapshot(target)
     assert "report.md" in before and "curves/all.png" in before
-    _write_run(hand_made_run, "trpo", "Acrobot-v1", 0, [100, 200, 300], [-500, -300, -100])
+    _write_run(run_dir, "trpo", "Acrobot-v1", 0, [100, 200, 300], [-500, -300, -100])
     kill_midway = (
         "import os, signal, sys; from benchmark import report; "
         "report.write_stability = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL); "
         "report.main([sys.argv[1]])"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    killed = subprocess.run([sys.executable, "-c", kill_midway, str(hand_made_run)], env=env, capture_output=True)
+    killed = subprocess.run([sys.executable, "-c", kill_midway, str(run_dir)], env=env, capture_output=True)
     assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()
     assert _snapshot(target) == before, "the previous report must be untouched"
+    assert len(list(run_dir.glob(".report.staging-*"))) == 1  # what the killed process had written
 
-    written = report.write_report(hand_made_run)
+    written = report.write_report(run_dir)
     assert "Acrobot-v1" in Path(written["results_md"]).read_text()
     assert (target / "curves" / "Acrobot-v1.png").is_file()
-    assert sorted(p.name for p in hand_made_run.iterdir()) == ["jobs", "report"], "no staging left"
+    assert sorted(p.name for p in run_dir.iterdir()) == ["jobs", "report"], "the dead process' staging is removed"
 
 
 def test_the_report_refuses_to_replace_a_directory_it_did_not_write(
