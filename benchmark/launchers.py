@@ -144,17 +144,6 @@ class FileLock:
         self.write_note(note or {})
         return self
 
-    def holder(self) -> dict[str, Any]:
-        """The note of the current holder (``{}`` if none is readable); takes nothing."""
-        try:
-            fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
-        except OSError:
-            return {}
-        try:
-            return _read_note(fd)
-        finally:
-            os.close(fd)
-
     def write_note(self, note: dict[str, Any]) -> None:
         """Replace the note in the file (the lock must be held)."""
         assert self.fd is not None, "FileLock.write_note: the lock is not held"
@@ -361,9 +350,10 @@ PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def _die_with_parent_fn() -> Any:
-    """A ``preexec_fn`` that makes the child get SIGKILL when the launching thread's process dies (Linux).
+    """A ``preexec_fn`` that makes the child get SIGKILL when the thread that started it exits (Linux).
 
-    ``None`` elsewhere. ``prctl`` is looked up here, in the parent, so the child (forked from a process
+    That thread waits for the child (a job's worker thread, or the Ray task), so the child dies with it
+    or with its whole process, ``kill -9`` included. ``None`` elsewhere. ``prctl`` is looked up here, in the parent, so the child (forked from a process
     with threads) only makes one foreign call. The parent's pid is checked after the call: a parent that
     died before it would otherwise go unnoticed.
     """

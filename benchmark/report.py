@@ -613,14 +613,21 @@ def _staging_prefix(out: Path) -> str:
 
 
 def _remove_stale_staging(out: Path) -> None:
-    """Remove staging directories beside ``out`` left by report processes of this host that died."""
+    """Remove staging directories beside ``out`` left by report processes of this host that died.
+
+    A previous report that such a process had moved aside but not replaced (see :func:`_install`) goes back
+    to ``out``.
+    """
     prefix = _staging_prefix(out)
-    for path in out.parent.glob(f"{prefix}*"):
+    for path in sorted(out.parent.glob(f"{prefix}*")):
         try:
             pid = int(path.name[len(prefix) :].split("-", 1)[0])
             os.kill(pid, 0)
         except ProcessLookupError:
-            shutil.rmtree(path, ignore_errors=True)
+            if path.name.endswith("-previous") and not out.exists():
+                os.rename(path, out)
+            else:
+                shutil.rmtree(path, ignore_errors=True)
         except (ValueError, PermissionError):
             continue
 
@@ -631,10 +638,14 @@ def _install(staging: Path, out: Path) -> None:
         os.rename(staging, out)
     elif _exchange(staging, out):  # out is the new report now, staging the previous one
         shutil.rmtree(staging)
-    else:
+    else:  # two renames: between them only ``previous`` exists (put back by the next report if killed there)
         previous = staging.with_name(staging.name + "-previous")
         os.rename(out, previous)
-        os.rename(staging, out)
+        try:
+            os.rename(staging, out)
+        except BaseException:
+            os.rename(previous, out)
+            raise
         shutil.rmtree(previous)
 
 

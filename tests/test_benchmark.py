@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -462,6 +463,22 @@ def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_
     assert "Acrobot-v1" in Path(written["results_md"]).read_text()
     assert (target / "curves" / "Acrobot-v1.png").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == ["jobs", "report"], "the dead process' staging is removed"
+
+
+def test_without_an_atomic_swap_the_report_still_replaces_the_previous_one_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(report, "_exchange", lambda a, b: False)  # no renameat2: two renames
+    run_dir = tmp_path / "run"
+    _write_run(run_dir, "staq-M1", "CartPole-v1", 0, [100, 200], [1, 2])
+    first = report.write_report(run_dir)
+    assert [p.name for p in first["ablation"]] == ["CartPole-v1.png"]  # type: ignore[union-attr]
+    shutil.rmtree(job_dir(run_dir, Job.make("staq-M1", "CartPole-v1", 0, 200, 100, 2)))
+    _write_run(run_dir, "staq", "CartPole-v1", 0, [100, 200], [3, 4])
+    report.write_report(run_dir)
+    assert "| CartPole-v1 | staq |" in (run_dir / "report" / "results.md").read_text()
+    assert not (run_dir / "report" / "ablation_memory").exists(), "nothing of the previous report is left"
+    assert sorted(p.name for p in run_dir.iterdir()) == ["jobs", "report"]
 
 
 def test_the_report_refuses_to_replace_a_directory_it_did_not_write(
