@@ -103,12 +103,13 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
       ``n_timesteps`` and ``learning_starts``, which the patched RL-Zoo objective sets from
       ``-n`` and the config), the range is capped at ``n_timesteps - learning_starts`` (its lower
       end too, if needed), so every trial makes at least one policy update; a warning says so.
-      A budget at or below ``learning_starts + 1`` is refused (ValueError). Why clamp rather than
-      only warn: RL-Zoo users shrink ``-n`` for quick searches (``-n 5000`` in the README) and
-      expect each trial's score to measure learning; a trial without a policy update scores
-      the initial uniform policy, which is noise to TPE and a wasted trial (about 40% of them
-      at ``-n 5000``, all of them at ``-n 1000``). With a budget of ``learning_starts + 10000``
-      or more the paper's range is used unchanged.
+      A budget at or below ``learning_starts`` is refused (ValueError). From your own Optuna
+      loop, ``trial.set_user_attr("n_timesteps", n)`` before sampling does the same.
+      Why clamp rather than only warn: RL-Zoo users shrink ``-n`` for quick searches (``-n
+      5000`` in the README) and expect each trial's score to measure learning; a trial without
+      a policy update scores the initial uniform policy, which is noise to TPE and a wasted
+      trial (about 40% of them at ``-n 5000``, all of them at ``-n 1000``). With a budget of
+      ``learning_starts + 10000`` or more the paper's range is used unchanged.
     - ``reward_scale`` c [0.3, 300] log: paper 10 (Classic), 1 (Hopper), 200 (MinAtar); it sets
       how large Q is relative to the entropy weight.
 
@@ -134,11 +135,6 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     return hyperparams
 
 
-#: Trial user attributes that tell the samplers the training budget (set by the patched
-#: ``ExperimentManager.objective``; set them yourself when calling a sampler from your own loop).
-BUDGET_ATTRS = ("n_timesteps", "learning_starts")
-
-
 def _policy_update_interval_range(trial: optuna.Trial, low: int, high: int) -> tuple[int, int]:
     """``[low, high]`` capped so that ``learning_starts + interval <= n_timesteps`` (see the sampler)."""
     n_timesteps = trial.user_attrs.get("n_timesteps")
@@ -149,8 +145,8 @@ def _policy_update_interval_range(trial: optuna.Trial, low: int, high: int) -> t
     if room < 1:
         raise ValueError(
             f"n_timesteps={n_timesteps} is invalid: StaQ's first policy update comes after "
-            f"learning_starts={learning_starts} + policy_update_interval (>= 1) steps; give -n > "
-            f"{learning_starts + 1} (or lower learning_starts), or no trial ever updates its policy"
+            f"learning_starts={learning_starts} + policy_update_interval (>= 1) steps, so no trial would "
+            f"ever update its policy; give -n > {learning_starts} (or a lower learning_starts)"
         )
     if room >= high:
         return low, high
