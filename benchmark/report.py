@@ -635,8 +635,13 @@ def _remove_stale_staging(out: Path) -> None:
 def _install(staging: Path, out: Path) -> None:
     """Put the complete ``staging`` directory at ``out``, replacing an earlier report only now."""
     if not out.exists():
-        os.rename(staging, out)
-    elif _exchange(staging, out):  # out is the new report now, staging the previous one
+        try:
+            os.rename(staging, out)
+            return
+        except OSError:  # another report got there first: replace it as below
+            if not out.is_dir():
+                raise
+    if _exchange(staging, out):  # out is the new report now, staging the previous one
         shutil.rmtree(staging)
     else:  # two renames: between them only ``previous`` exists (put back by the next report if killed there)
         previous = staging.with_name(staging.name + "-previous")
