@@ -9,7 +9,8 @@
 #   install           .whl/*.whl into $SITE (pip --no-index --no-deps: the machine's torch stays), put on
 #                     PYTHONPATH after the worktree; skipped without .whl (the packages are installed already)
 #   package           pip install --no-index --no-build-isolation --no-deps -e .
-#   pip-check         pip check, failing on what concerns staq_sb3 or a carried package (gpu_wheels --audit)
+#   pip-check         python -m benchmark.gpu_wheels --audit: every requirement of staq_sb3 and of the carried
+#                     packages met (extras included), and what `pip check` says of them
 #   imports           every package StaQ uses, one step of each kind of environment, the CUDA device
 #   learn             StaQ on CartPole-v1, 3000 steps on the GPU: steps/s and where the stack lives
 #   tests             the CUDA tests: stack, buffer cache, StaQ, kernels, and conv stacks where they exist
@@ -17,8 +18,8 @@
 #   throughput-learn  python -m benchmark.throughput --device cuda --only learn
 # Files under $OUT (7 of the 8 the device tool returns): summary.txt, gpu-check.log (all steps' output),
 # gpu-tests.log, throughput-gpu.{md,json}, throughput-gpu-learn.{md,json}. Commit them under
-# benchmark/results/ (they name the device). The timeouts add up to 570 s (run it with timeout_s 600); the whole check is expected to
-# take 4-5 minutes on an H100.
+# benchmark/results/ (they name the device). The timeouts add up to 570 s (the device call: timeout_s
+# 600); 4-5 minutes is the estimate for an H100, not yet measured.
 #   --rehearse      the same steps on the CPU, shorter (checks this script where no GPU is); skips `package`
 #                   (it would install into the Python in use)
 #   --install-only  install, package and pip-check only (benchmark/gpu_wheels_check.sh uses it)
@@ -113,18 +114,21 @@ for env_id in ["CartPole-v1", "DiscreteHopper-v4", "LunarLander-v3", "MinAtar/Br
     env = gym.make(env_id)
     env.reset(seed=0)
     env.step(env.action_space.sample())
-    print(f"{env_id}: {env.observation_space}")
+    print(f"{env_id}: observations {env.observation_space.shape}, {env.action_space}")
 if sys.argv[1] == "cuda":
     assert th.cuda.is_available(), "torch sees no CUDA device"
     print("CUDA device:", th.cuda.get_device_name(0), th.cuda.get_device_properties(0))
 EOF
-step learn 45 "$PY" - "$DEVICE" <<'EOF'
+LEARN_STEPS=3000
+[ "$MODE" = cpu ] && LEARN_STEPS=1000
+step learn 60 "$PY" - "$DEVICE" "$LEARN_STEPS" <<'EOF'
 import sys, time
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from staq_sb3 import StaQ
-device, steps = sys.argv[1], 3000
+device, steps = sys.argv[1], int(sys.argv[2])
 model = StaQ("MlpPolicy", "CartPole-v1", learning_starts=500, policy_update_interval=500, device=device, seed=0)
+print(f"learning {steps} steps on {model.device}", flush=True)
 start = time.perf_counter()
 model.learn(steps)
 if model.device.type == "cuda":
@@ -142,7 +146,7 @@ SELECT=()
 [ "$MODE" = cpu ] && SELECT=(-k "cuda or device")                      # the rehearsal: a few tests
 [ "$MODE" = cuda ] && "$PY" -c "import xdist" 2>/dev/null && SELECT=(-n 4)  # 16 cores there
 # shellcheck disable=SC2086
-STEP_LOG=$OUT/gpu-tests.log step tests 150 "$PY" -m pytest -q -p no:cacheprovider -rs "${SELECT[@]}" $TESTS
+STEP_LOG=$OUT/gpu-tests.log step tests 135 "$PY" -m pytest -q -p no:cacheprovider -rs "${SELECT[@]}" $TESTS
 if [ "$MODE" = cpu ]; then
     step throughput 120 "$PY" -m benchmark.throughput --device cpu --quick --only update --out "$OUT/throughput-gpu.md"
     step throughput-learn 120 "$PY" -m benchmark.throughput --device cpu --quick --only memory \

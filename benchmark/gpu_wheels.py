@@ -264,7 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, version in sorted(closure.pins.items()):
         shadowed = " (shadows the image's)" if name in GPU_IMAGE_SET else ""
         print(f"  {name}=={version}{shadowed}")
-    print(f"left to the GPU image: {', '.join(sorted({canonicalize_name(Requirement(r).name) for _, r in closure.image}))}")
+    print(
+        f"left to the GPU image: {', '.join(sorted({canonicalize_name(Requirement(r).name) for _, r in closure.image}))}"
+    )
     for parent, req in sorted(closure.image):  # what the audit there may find unmet
         name = canonicalize_name(Requirement(req).name)
         bounded = any(spec.operator in ("<", "<=", "==", "~=") for spec in Requirement(req).specifier)
