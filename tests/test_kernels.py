@@ -94,6 +94,48 @@ def test_avx2_build_matches_the_reference(monkeypatch, tmp_path):
         assert th.allclose(kernels.stack_mlp(x, layers), ref, rtol=1e-5, atol=2e-5 * max(sizes) ** 0.5)
 
 
+def non_finite_inputs(batch: int, n_in: int) -> th.Tensor:
+    """``(batch, n_in)`` normal rows, with a NaN in row 0, +inf in row 1 and -inf in row 2 (where they exist)."""
+    x = th.randn(batch, n_in)
+    for row, value in zip(range(batch), (float("nan"), float("inf"), float("-inf"))):
+        x[row, row % n_in] = value
+    return x
+
+
+@needs_kernel
+@pytest.mark.parametrize("isa", ["native", "AVX2"])
+@pytest.mark.parametrize("batch", [1, 3, 8, 13])
+def test_stack_mlp_propagates_nan_and_inf_as_the_float64_reference(monkeypatch, tmp_path, isa, batch):
+    """A NaN (or an inf that becomes one) before a ReLU stays NaN, as with torch.relu: a max-based ReLU
+    that returns 0 for NaN would hide a bad observation behind finite logits."""
+    if isa == "AVX2":
+        avx2 = kernels._Kernel(kernels.compile_kernel("AVX2", tmp_path), "AVX2")
+        monkeypatch.setattr(kernels, "load", lambda: avx2)
+    for sizes in MLP_SIZES[:3]:
+        layers = random_layers(batch, 4, sizes)
+        x = non_finite_inputs(batch, sizes[0])
+        out, ref = kernels.stack_mlp(x, layers), reference_mlp(x, layers, relu=True)
+        assert th.equal(out.isnan(), ref.isnan()) and th.equal(out.isinf(), ref.isinf())
+        assert out[:, 0].isnan().all()  # the NaN row: NaN everywhere
+        finite = ref.isfinite()
+        assert th.allclose(out[finite], ref[finite], rtol=1e-5, atol=2e-5 * max(sizes) ** 0.5)
+
+
+@pytest.mark.parametrize("batch", [1, 3, 16, 20])
+def test_stack_gives_non_finite_logits_on_both_paths(batch):
+    """The native path (batch <= 16) and the torch path agree: non-finite observation in, non-finite logits out."""
+    stack = StackedQNet(11, 7, [64, 32], capacity=4)
+    for seed in range(4):
+        stack.push(make_mlp(seed, 11, [64, 32], 7), weight=0.5)
+    x = non_finite_inputs(batch, 11)
+    logits = stack(x)
+    with kernels.native(False):
+        expected = stack(x)
+    assert th.equal(logits.isfinite(), expected.isfinite())
+    assert not logits[: min(batch, 3)].isfinite().any()  # every action of a NaN/inf row
+    assert th.allclose(logits[3:], expected[3:], atol=1e-5)
+
+
 @needs_kernel
 def test_stack_mlp_rejects_bad_inputs():
     layers = random_layers(0, 3, [4, 8, 2])

@@ -12,7 +12,8 @@ acting worker thread runs it beside the gradient step.
 
 Without a compiler, on another architecture, or with ``STAQ_SB3_NATIVE=0``, :func:`load` returns
 None, :func:`supports` is False and the caller uses ``torch.baddbmm``: results agree to float32
-rounding (the tests bound the difference).
+rounding (the tests bound the difference), and a NaN or inf propagates as in torch (the kernel's ReLU
+keeps NaN: non-finite observation in, non-finite logits out, on both paths).
 """
 
 from __future__ import annotations

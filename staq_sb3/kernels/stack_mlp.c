@@ -28,7 +28,7 @@ typedef __m512 vec;
 #define VSET1 _mm512_set1_ps
 #define VFMA _mm512_fmadd_ps
 #define VADD _mm512_add_ps
-#define VRELU(v) _mm512_max_ps(v, _mm512_setzero_ps())
+#define VRELU(v) _mm512_max_ps(_mm512_setzero_ps(), v)
 typedef __mmask16 vmask;
 #define VMASK(n) ((__mmask16)((1u << (n)) - 1u))
 #define VLOADM(p, m) _mm512_maskz_loadu_ps(m, p)
@@ -42,7 +42,7 @@ typedef __m256 vec;
 #define VSET1 _mm256_set1_ps
 #define VFMA _mm256_fmadd_ps
 #define VADD _mm256_add_ps
-#define VRELU(v) _mm256_max_ps(v, _mm256_setzero_ps())
+#define VRELU(v) _mm256_max_ps(_mm256_setzero_ps(), v)
 typedef __m256i vmask;
 #define VMASK(n) _mm256_cmpgt_epi32(_mm256_set1_epi32(n), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
 #define VLOADM(p, m) _mm256_maskload_ps(p, m)
@@ -50,6 +50,8 @@ typedef __m256i vmask;
 #else
 #error "define STAQ_AVX512 or STAQ_AVX2"
 #endif
+/* VRELU is max(0, v) with the zero first: x86's maxps returns its *second* operand when either is NaN,
+ * so a NaN activation stays NaN (as torch.relu) instead of becoming 0; same instruction, same speed. */
 #define LINE 16     /* floats per 64-byte cache line */
 #define MAX_LAYERS 16
 #define INLINE static inline __attribute__((always_inline))
