@@ -18,13 +18,15 @@ from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.dqn import DQN
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
+
+from staq_sb3.guards import DataGuards
+from staq_sb3.validation import MDQN_ARGUMENTS, check_discrete_action_space, validated
 
 SelfMDQN = TypeVar("SelfMDQN", bound="MDQN")
 
@@ -120,7 +122,7 @@ def munchausen_target(
     return rewards + bonus + gamma * (1.0 - dones) * soft_next_value
 
 
-class MDQN(DQN):
+class MDQN(DataGuards, DQN):
     """
     Munchausen Deep Q-Network (M-DQN)
 
@@ -178,6 +180,7 @@ class MDQN(DQN):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
+    @validated(MDQN_ARGUMENTS)
     def __init__(
         self,
         policy: str | type[DQNPolicy],
@@ -210,23 +213,16 @@ class MDQN(DQN):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if not (np.isfinite(temperature) and temperature > 0):
-            raise ValueError(f"MDQN: `temperature` must be a finite float > 0, got temperature={temperature!r}")
-        if not (np.isfinite(alpha) and alpha >= 0):
-            raise ValueError(f"MDQN: `alpha` must be a finite float >= 0, got alpha={alpha!r}")
-        if not (np.isfinite(l0) and l0 <= 0):
-            raise ValueError(f"MDQN: `l0` must be a finite float <= 0, got l0={l0!r}")
         if n_steps > 1:
             warnings.warn(
                 f"MDQN with n_steps={n_steps}: the Munchausen bonus is only added for the first action of each "
                 "n-step segment; the M-DQN paper uses 1-step targets (n_steps=1).",
-                stacklevel=2,
+                stacklevel=3,  # the caller of MDQN(), above validated()'s wrapper
             )
         # Resolve the env here (as BaseAlgorithm would) so an unsupported action space fails with a clear message
         if env is not None:
             env = maybe_make_env(env, verbose)
-            if not isinstance(env.action_space, spaces.Discrete):
-                raise ValueError(f"MDQN only supports Discrete action spaces, got action_space={env.action_space}")
+            check_discrete_action_space("MDQN", env.action_space)
 
         super().__init__(
             policy,

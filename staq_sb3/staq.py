@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
 import zipfile
@@ -22,17 +21,15 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import LogitsReplayBuffer, LogitsReplayBufferSamples
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
+from staq_sb3.guards import DataGuards, check_observation
 from staq_sb3.policies import StaQPolicy
 from staq_sb3.stacked import StackedQNet
+from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
 
-BEHAVIORS = ("epsilon_softmax", "epsilon_greedy")
-TARGET_AGGS = ("mean", "min")
-TARGET_ESTIMATES = ("sample", "expected")
 
-
-class StaQ(OffPolicyAlgorithm):
+class StaQ(DataGuards, OffPolicyAlgorithm):
     """StaQ (finite-memory entropy-regularised Policy Mirror Descent with a stack of Q-networks).
 
     The policy is ``pi_k = softmax(xi_k)`` with ``xi_k = sum_j w_j Q_j`` over the last ``M`` critics
@@ -92,7 +89,9 @@ class StaQ(OffPolicyAlgorithm):
     policy: StaQPolicy
     replay_buffer: LogitsReplayBuffer
     actor: StackedQNet
+    _replay_buffer_base = LogitsReplayBuffer
 
+    @validated(STAQ_ARGUMENTS, staq_relations)
     def __init__(
         self,
         policy: str | type[StaQPolicy],
@@ -131,25 +130,6 @@ class StaQ(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        _check_hyperparameters(
-            memory_size=memory_size,
-            policy_update_interval=policy_update_interval,
-            kl_weight=kl_weight,
-            ent_weight_initial=ent_weight_initial,
-            ent_weight_final=ent_weight_final,
-            ent_decay_steps=ent_decay_steps,
-            epsilon=epsilon,
-            behavior=behavior,
-            target_agg=target_agg,
-            target_update_interval=target_update_interval,
-            target_estimate=target_estimate,
-            gamma=gamma,
-            batch_size=batch_size,
-            buffer_size=buffer_size,
-            policy_kwargs=policy_kwargs,
-            overlap_acting=overlap_acting,
-            overlap_targets=overlap_targets,
-        )
         super().__init__(
             policy,
             env,
@@ -209,21 +189,11 @@ class StaQ(OffPolicyAlgorithm):
 
     # -- setup -------------------------------------------------------------------------------
     def _setup_model(self) -> None:
-        if not isinstance(self.action_space, spaces.Discrete):
-            raise ValueError(
-                f"StaQ needs a Discrete action space, got {self.action_space}; for a continuous "
-                "control task, discretise it (e.g. staq_sb3.envs.DiscretizedActionWrapper)"
-            )
-        if self.action_space.n < 2:
-            raise ValueError(f"StaQ needs at least 2 actions, got action_space={self.action_space}")
+        check_discrete_action_space("StaQ", self.action_space, min_actions=2)
         if isinstance(self.observation_space, spaces.Dict):
             raise ValueError("StaQ's MlpPolicy needs a Box/Discrete/MultiBinary observation space, got a Dict space")
         if self.replay_buffer_class is None:
-            self.replay_buffer_class = LogitsReplayBuffer
-        elif not issubclass(self.replay_buffer_class, LogitsReplayBuffer):
-            raise ValueError(
-                f"replay_buffer_class must subclass LogitsReplayBuffer (it stores next-state logits), got {self.replay_buffer_class}"
-            )
+            self.replay_buffer_class = LogitsReplayBuffer  # another is refused up front (validation.py)
         self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
         super()._setup_model()
         self._create_aliases()
@@ -354,13 +324,15 @@ class StaQ(OffPolicyAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """``argmax xi`` if deterministic, else an action of the behaviour policy (with epsilon)."""
+        """``argmax xi`` if deterministic, else an action of the behaviour policy (with epsilon); as SB3's
+        ``predict``, an unvectorised observation gives a 0-d array. A NaN or inf raises a ``ValueError``."""
+        check_observation(observation)
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         with th.no_grad():
             obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
             actions = self._behavior_actions(self.policy.logits(obs_tensor))
-        return (actions if vectorized else actions[0]), state
+        return (actions if vectorized else actions.squeeze(axis=0)), state
 
     # -- learning ----------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
@@ -533,10 +505,9 @@ class StaQ(OffPolicyAlgorithm):
 
     # -- saving ------------------------------------------------------------------------------
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer``; the cached logits move to this model's device."""
+        """SB3's ``load_replay_buffer`` after checking that the buffer fits (:class:`~staq_sb3.guards.DataGuards`);
+        the cached logits move to this model's device."""
         super().load_replay_buffer(path, truncate_last_traj)
-        if not isinstance(self.replay_buffer, LogitsReplayBuffer):
-            raise ValueError(f"{path} holds a {type(self.replay_buffer).__name__}, not a StaQ LogitsReplayBuffer")
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 
     def _excluded_save_params(self) -> list[str]:
@@ -571,62 +542,3 @@ def _check_staq_save_file(path: str | pathlib.Path) -> None:
     missing = [key for key in ("memory_size", "policy_update_interval", "kl_weight") if key not in data]
     if missing:
         raise ValueError(f"{path} is an SB3 save file but not a StaQ model (missing {missing})")
-
-
-def _check_hyperparameters(
-    *,
-    memory_size: int,
-    policy_update_interval: int,
-    kl_weight: float,
-    ent_weight_initial: float,
-    ent_weight_final: float,
-    ent_decay_steps: int,
-    epsilon: float,
-    behavior: str,
-    target_agg: str,
-    target_update_interval: int,
-    target_estimate: str,
-    gamma: float,
-    batch_size: int,
-    buffer_size: int,
-    policy_kwargs: dict[str, Any] | None,
-    overlap_acting: bool | None,
-    overlap_targets: bool | None,
-) -> None:
-    """Validate StaQ's hyperparameters up front; every message names the argument, value and range."""
-
-    def fail(name: str, value: Any, allowed: str) -> None:
-        raise ValueError(f"{name}={value!r} is invalid: {allowed}")
-
-    if isinstance(memory_size, bool) or not isinstance(memory_size, (int, np.integer)) or memory_size < 1:
-        fail("memory_size", memory_size, "expected an integer >= 1")
-    if not isinstance(policy_update_interval, (int, np.integer)) or policy_update_interval < 1:
-        fail("policy_update_interval", policy_update_interval, "expected an integer >= 1")
-    if not (isinstance(kl_weight, (int, float)) and math.isfinite(kl_weight) and kl_weight >= 0):
-        fail("kl_weight", kl_weight, "expected a finite number >= 0")
-    for name, value in (("ent_weight_initial", ent_weight_initial), ("ent_weight_final", ent_weight_final)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            fail(name, value, "expected a finite number > 0 (tau = 0 makes the policy's logits infinite)")
-    if not isinstance(ent_decay_steps, (int, np.integer)) or ent_decay_steps < 0:
-        fail("ent_decay_steps", ent_decay_steps, "expected an integer >= 0")
-    if not (isinstance(epsilon, (int, float)) and 0.0 <= epsilon <= 1.0):
-        fail("epsilon", epsilon, "expected a probability in [0, 1]")
-    if behavior not in BEHAVIORS:
-        fail("behavior", behavior, f"expected one of {BEHAVIORS}")
-    if target_agg not in TARGET_AGGS:
-        fail("target_agg", target_agg, f"expected one of {TARGET_AGGS}")
-    if target_estimate not in TARGET_ESTIMATES:
-        fail("target_estimate", target_estimate, f"expected one of {TARGET_ESTIMATES}")
-    if not isinstance(target_update_interval, (int, np.integer)) or target_update_interval < 1:
-        fail("target_update_interval", target_update_interval, "expected an integer >= 1")
-    if not 0.0 <= gamma <= 1.0:
-        fail("gamma", gamma, "expected a discount in [0, 1]")
-    if batch_size < 1:
-        fail("batch_size", batch_size, "expected an integer >= 1")
-    if buffer_size < 1:
-        fail("buffer_size", buffer_size, "expected an integer >= 1")
-    for name, value in (("overlap_acting", overlap_acting), ("overlap_targets", overlap_targets)):
-        if value is not None and not isinstance(value, bool):
-            fail(name, value, "expected True, False or None (auto: on for the CPU with >= 2 cores)")
-    if policy_kwargs and policy_kwargs.get("memory_size", memory_size) != memory_size:
-        fail("policy_kwargs", policy_kwargs, "memory_size is StaQ's own argument, not a policy keyword")

@@ -1,0 +1,187 @@
+"""What reaches a model from outside is checked where it enters: environment steps, ``predict`` inputs, replay buffers.
+
+:class:`DataGuards` is a mixin of SB3 off-policy algorithms (StaQ and MDQN put it first in their bases):
+
+- a NaN or inf reward, observation or final observation (``infos[i]["terminal_observation"]``) from the
+  environment raises a ``ValueError`` naming it, the env index and the step, *before* the step is stored
+  in the replay buffer (so the networks, the buffer and the cached logits stay finite and the model can be
+  saved); the first observation after a reset is checked when ``learn()`` starts;
+- ``predict`` refuses a non-finite observation (a ``ValueError``) instead of acting on it;
+- ``load_replay_buffer`` loads the pickle into a local, compares its class, action count, observation
+  shape and dtype and number of envs with the model's, and only then replaces the model's buffer: a refused
+  buffer leaves the model's own untouched.
+
+The per-step check is a few ``np.isfinite`` calls on arrays of ``n_envs`` rows (its cost beside a
+``learn()`` step is a row of ``python -m benchmark.throughput --only checks``). SB3's ``VecCheckNan`` wrapper
+checks actions as well, and tells where a NaN came from; it does not see final observations.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.preprocessing import get_obs_shape
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+
+from staq_sb3.validation import invalid
+
+
+def first_non_finite(name: str, value: Any) -> tuple[str, tuple[int, ...], Any] | None:
+    """The first NaN or inf entry of an array (or a dict of arrays) as ``(its name, its index, its value)``.
+
+    None when every entry is finite; integer and boolean arrays are finite. ``name`` is e.g. ``"reward"``;
+    the entry's name adds the key and the index: ``"observation['image'][0, 3]"``.
+    """
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = first_non_finite(f"{name}[{key!r}]", item)
+            if found is not None:
+                return found
+        return None
+    array = np.asarray(value)
+    if array.dtype.kind not in "fc" or np.isfinite(array).all():
+        return None
+    index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
+    entry = f"{name}[{', '.join(map(str, index))}]" if index else name
+    return entry, index, array[index]
+
+
+def check_observation(observation: Any) -> None:
+    """``predict``'s input: a ``ValueError`` naming the first NaN or inf entry, if any."""
+    found = first_non_finite("observation", observation)
+    if found is not None:
+        entry, _, value = found
+        raise invalid(entry, value, "expected a finite observation (predict refuses NaN and inf)")
+
+
+class DataGuards:
+    """Mixin of an SB3 ``OffPolicyAlgorithm`` (first in the bases): see the module docstring."""
+
+    _replay_buffer_base: type[ReplayBuffer] = ReplayBuffer
+    """What ``load_replay_buffer`` requires when the model has no ``replay_buffer_class`` yet."""
+    # set by OffPolicyAlgorithm
+    num_timesteps: int
+    n_envs: int
+    verbose: int
+    device: th.device
+    env: VecEnv | None
+    action_space: spaces.Space
+    observation_space: spaces.Space
+    replay_buffer: ReplayBuffer | None
+    replay_buffer_class: type[ReplayBuffer] | None
+    _vec_normalize_env: VecNormalize | None
+    _last_obs: Any
+
+    # -- environment steps -----------------------------------------------------------------------
+    def _check_step(self, new_obs: Any, reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        """A ``ValueError`` if the values of this step that the replay buffer would store hold a NaN or inf."""
+        vec_normalize = self._vec_normalize_env
+        if vec_normalize is not None:  # the buffer stores the unnormalised values
+            new_obs, reward = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
+        for what, name, value, env_index in (
+            ("reward", "reward", reward, None),
+            ("observation", "observation", new_obs, None),
+        ):
+            self._refuse_non_finite(what, name, value, env_index)
+        for i in np.flatnonzero(dones):
+            final = infos[i].get("terminal_observation")
+            if final is not None:
+                self._refuse_non_finite("final observation", f'infos[{i}]["terminal_observation"]', final, int(i))
+
+    def _refuse_non_finite(self, what: str, name: str, value: Any, env_index: int | None) -> None:
+        found = first_non_finite(name, value)
+        if found is None:
+            return
+        entry, index, bad = found
+        env_index = index[0] if env_index is None else env_index
+        raise invalid(
+            entry,
+            bad,
+            f"expected a finite {what} from the environment; env index {env_index}, step "
+            f"{self.num_timesteps} (num_timesteps). Nothing of this step entered the replay buffer: the "
+            "model is unchanged and can be saved (SB3's VecCheckNan wrapper helps find the cause)",
+        )
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        self._check_step(new_obs, reward, dones, infos)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        # the first observation (of a reset) is stored with the first step: check it before any action
+        original = getattr(self, "_last_original_obs", None) if self._vec_normalize_env is not None else None
+        first = original if original is not None else self._last_obs
+        if first is not None:
+            self._refuse_non_finite("observation (after a reset)", "observation", first, None)
+        return result
+
+    # -- acting ------------------------------------------------------------------------------------
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``; a NaN or inf in ``observation`` raises a ``ValueError``."""
+        check_observation(observation)
+        return super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+
+    # -- replay buffers ----------------------------------------------------------------------------
+    def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``, which replaces the model's buffer only with one that fits the model.
+
+        :raises ValueError: the pickle is not a replay buffer of this model's class, or its action count,
+            observation shape or dtype, or number of envs differ from the model's (all differences named);
+            the model's own buffer is left as it was.
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        differences = self._replay_buffer_differences(buffer)
+        if differences:
+            raise invalid(
+                "path",
+                str(path),
+                f"the replay buffer there does not fit this model: {'; '.join(differences)} (the model keeps its own buffer)",
+            )
+        # as SB3's load_replay_buffer
+        if not hasattr(buffer, "handle_timeout_termination"):  # pragma: no cover  (SB3 < 2.1)
+            buffer.handle_timeout_termination = False
+            buffer.timeouts = np.zeros_like(buffer.dones)
+        if isinstance(buffer, HerReplayBuffer):
+            assert self.env is not None, "You must pass an environment at load time when using `HerReplayBuffer`"
+            buffer.set_env(self.env)
+            if truncate_last_traj:
+                buffer.truncate_last_trajectory()
+        buffer.device = self.device
+        self.replay_buffer = buffer
+
+    def _replay_buffer_differences(self, buffer: Any) -> list[str]:
+        """What keeps ``buffer`` from being this model's replay buffer (empty: nothing)."""
+        required = self.replay_buffer_class or self._replay_buffer_base
+        if not isinstance(buffer, required):
+            return [f"it holds a {type(buffer).__module__}.{type(buffer).__qualname__}, not a {required.__qualname__}"]
+        mine, theirs = self.action_space, buffer.action_space
+        checks = [
+            ("action space", type(theirs).__name__, type(mine).__name__),
+            ("n_actions", getattr(theirs, "n", None), getattr(mine, "n", None)),
+            ("observation space", type(buffer.observation_space).__name__, type(self.observation_space).__name__),
+            ("observation shape", buffer.obs_shape, get_obs_shape(self.observation_space)),
+            ("observation dtype", buffer.observation_space.dtype, self.observation_space.dtype),
+            ("n_envs", buffer.n_envs, self.n_envs),
+        ]
+        return [f"{what} {a} (the model's: {b})" for what, a, b in checks if a != b]
