@@ -11,6 +11,7 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
    step of batch 256 per environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network,
    n_envs = 1 and 8; and StaQ M = 300 without its worker thread (``overlap_acting`` and
    ``overlap_targets`` off: one core, as DQN) / DQN;
+3b. the NaN/inf check of each environment step's data (``staq_sb3.guards``) / a ``learn()`` step (goal 2%);
 4. resident memory of StaQ M = 300 and DQN (fresh subprocesses), stack bytes / raw weight bytes;
 5. on CUDA only: deterministic acting steps/s on DiscreteHopper-v4 (paper DQN: 1460, StaQ: 640),
    training M = 300 / M = 1, and device-to-host synchronisations per training step.
@@ -265,6 +266,56 @@ def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]
     return results
 
 
+# -- 3b. the finite-data check of every environment step ----------------------------------------
+def step_check_cost(
+    device: th.device,
+    steps: int,
+    rounds: int,
+    all_n_envs: tuple[int, ...] = (1, 8),
+    memory_sizes: tuple[int, ...] = (1, 300),
+    warm_up: int = 1500,
+) -> list[Result]:
+    """``DataGuards._check_step`` (NaN/inf in a step's rewards, observations and a final observation) /
+    one ``learn()`` step, n_envs = 1 and 8, StaQ M = 1 (the cheapest learn step: the largest ratio) and
+    M = 300; the check timed on a step where one env's episode ended (its final observation is checked too)."""
+    results = []
+    for n_envs in all_n_envs:
+        models = {m: staq_model(m, device, n_envs) for m in memory_sizes}
+        for model in models.values():
+            fill_buffer(model, 50_000)
+            model.learn(warm_up)  # past learning_starts (1000): training steps
+        model = models[memory_sizes[0]]
+        obs = model.env.reset()
+        rewards, dones = np.ones(n_envs, np.float32), np.zeros(n_envs, bool)
+        dones[0] = True
+        infos: list[dict[str, Any]] = [{"terminal_observation": obs[0].copy()}] + [{} for _ in range(n_envs - 1)]
+        check = model._check_step
+        repeats = 200
+
+        def check_time() -> float:
+            def checks() -> None:
+                for _ in range(repeats):
+                    check(obs, rewards, dones, infos)
+
+            return median_time(checks, 5) / repeats
+
+        fns: dict[str, Callable[[], float]] = {"check": check_time}
+        fns.update({f"M={m}": (lambda model=model: 1.0 / learn_rate(model, steps)) for m, model in models.items()})
+        times = interleaved(fns, rounds)
+        for m in models:
+            step = n_envs * times[f"M={m}"]  # one check per vectorised step of n_envs environment steps
+            results.append(
+                Result(
+                    f"finite-data check / learn() step, n_envs={n_envs}, StaQ M={m}",
+                    times["check"] / step,
+                    0.02,
+                    "<=",
+                    f"check {times['check'] * 1e6:.1f} us, learn() step {step * 1e3:.2f} ms",
+                )
+            )
+    return results
+
+
 # -- 4. memory --------------------------------------------------------------------------------
 _RSS_SCRIPT = """
 import json, sys, torch as th
@@ -392,7 +443,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the issue's figures: 1)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and steps (a smoke run, noisier)")
-    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn memory gpu")
+    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn checks memory gpu")
     parser.add_argument("--out", default=None, help="also write the markdown table (and a .json beside it) here")
     args = parser.parse_args(argv)
 
@@ -401,7 +452,7 @@ def main(argv: list[str] | None = None) -> None:
     warnings.filterwarnings("ignore", message=".*DiscreteHopper-v4 is out of date", category=DeprecationWarning)
     device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
-    sections = set(args.only or ["acting", "update", "learn", "memory", "gpu"])
+    sections = set(args.only or ["acting", "update", "learn", "checks", "memory", "gpu"])
     results: list[Result] = []
     header = f"StaQ throughput targets on {machine_description(device, args.threads)}"
     print(header, flush=True)
@@ -410,6 +461,7 @@ def main(argv: list[str] | None = None) -> None:
         ("acting", lambda: acting_vs_bandwidth(device, repeats)),
         ("update", lambda: policy_update_cost(device, max(3, repeats // 4))),
         ("learn", lambda: learn_throughput(device, steps, rounds)),
+        ("checks", lambda: step_check_cost(device, steps, rounds)),
         ("memory", lambda: memory(root)),
     ]
     if device.type == "cuda":

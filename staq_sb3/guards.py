@@ -50,7 +50,7 @@ def first_non_finite(name: str, value: Any) -> tuple[str, tuple[int, ...], Any] 
         return None
     index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
     entry = f"{name}[{', '.join(map(str, index))}]" if index else name
-    return entry, index, array[index]
+    return entry, index, array[index].item()
 
 
 def check_observation(observation: Any) -> None:
@@ -85,17 +85,14 @@ class DataGuards:
         vec_normalize = self._vec_normalize_env
         if vec_normalize is not None:  # the buffer stores the unnormalised values
             new_obs, reward = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
-        for what, name, value, env_index in (
-            ("reward", "reward", reward, None),
-            ("observation", "observation", new_obs, None),
-        ):
-            self._refuse_non_finite(what, name, value, env_index)
+        self._refuse_non_finite("reward", "reward", reward, None)
+        self._refuse_non_finite("observation", "observation", new_obs, None)
         for i in np.flatnonzero(dones):
             final = infos[i].get("terminal_observation")
             if final is not None:
                 self._refuse_non_finite("final observation", f'infos[{i}]["terminal_observation"]', final, int(i))
 
-    def _refuse_non_finite(self, what: str, name: str, value: Any, env_index: int | None) -> None:
+    def _refuse_non_finite(self, what: str, name: str, value: Any, env_index: int | None, when: str = "") -> None:
         found = first_non_finite(name, value)
         if found is None:
             return
@@ -105,8 +102,8 @@ class DataGuards:
             entry,
             bad,
             f"expected a finite {what} from the environment; env index {env_index}, step "
-            f"{self.num_timesteps} (num_timesteps). Nothing of this step entered the replay buffer: the "
-            "model is unchanged and can be saved (SB3's VecCheckNan wrapper helps find the cause)",
+            f"{self.num_timesteps} (num_timesteps{when}). Nothing of this step entered the replay buffer or the "
+            "networks: the model can be saved (SB3's VecCheckNan wrapper helps find the cause)",
         )
 
     def _store_transition(
@@ -127,7 +124,7 @@ class DataGuards:
         original = getattr(self, "_last_original_obs", None) if self._vec_normalize_env is not None else None
         first = original if original is not None else self._last_obs
         if first is not None:
-            self._refuse_non_finite("observation (after a reset)", "observation", first, None)
+            self._refuse_non_finite("observation", "observation", first, None, when=", the first observation")
         return result
 
     # -- acting ------------------------------------------------------------------------------------

@@ -35,3 +35,11 @@ def test_throughput_sections_report_ratios() -> None:
     assert update.measured > 0 and "M=300" in update.detail
     table = throughput.report([*acting, update], "header")
     assert table.count("\n| ") == 4  # the column titles and 3 result rows
+
+
+def test_throughput_step_check_section_reports_a_ratio() -> None:
+    (result,) = throughput.step_check_cost(
+        th.device("cpu"), steps=10, rounds=1, all_n_envs=(2,), memory_sizes=(1,), warm_up=10
+    )
+    assert result.name == "finite-data check / learn() step, n_envs=2, StaQ M=1"
+    assert 0 < result.measured < 1 and result.goal == 0.02

@@ -175,7 +175,7 @@ def test_bad_hyperparameters_raise_value_error_naming_argument(kwargs, name):
 
 
 def test_box_action_space_is_rejected_at_construction():
-    with pytest.raises(ValueError, match="Discrete.*Box"):
+    with pytest.raises(ValueError, match="action_space=Box.* is invalid: MDQN needs a Discrete action space"):
         MDQN("MlpPolicy", "Pendulum-v1")
     with pytest.raises(ValueError, match="Discrete"):
         MDQN("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2))

@@ -233,6 +233,19 @@ def test_predict_single_and_batched_observations():
     assert actions.shape == (3,)
 
 
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_predict_of_one_observation_returns_an_array_as_sb3(deterministic):
+    """SB3's predict gives a 0-d np.ndarray for an unvectorised observation (DQN's random branch too)."""
+    obs, _ = gym.make("CartPole-v1").reset(seed=0)
+    model = StaQ("MlpPolicy", "CartPole-v1", **FAST)
+    model.actor.push(model.q_net)
+    expected, _ = DQN("MlpPolicy", "CartPole-v1").predict(obs, deterministic=deterministic)
+    for _ in range(5):  # the behaviour policy's epsilon branch as well
+        action, _ = model.predict(obs, deterministic=deterministic)
+        assert type(action) is np.ndarray and action.shape == expected.shape == ()
+        assert action.dtype == expected.dtype
+
+
 def test_greedy_behaviour_of_the_empty_stack_is_uniform():
     model = StaQ("MlpPolicy", "CartPole-v1", epsilon=0.0, behavior="epsilon_greedy", **FAST)
     actions = model._behavior_actions(th.zeros(400, 2))
