@@ -1,19 +1,26 @@
-"""Replay buffer that also stores the current policy's logits of every next state (SPEC Sec. 7)."""
+"""Replay buffers that also store the current policy's logits of every next state (SPEC Sec. 7).
+
+The logits cache is one mixin (:class:`LogitsCache`) over SB3's two buffers: :class:`LogitsReplayBuffer`
+(``ReplayBuffer``: Box, Discrete, ... observations) and :class:`DictLogitsReplayBuffer`
+(``DictReplayBuffer``: Dict observations).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
 from staq_sb3.epmd import PolicyUpdate, apply_to_logits
 
-QFunction = Callable[[th.Tensor], th.Tensor]
+Observations = th.Tensor | TensorDict
+QFunction = Callable[[Observations], th.Tensor]
 LazyLogits = Callable[[], th.Tensor]
 
 
@@ -29,8 +36,20 @@ class LogitsReplayBufferSamples(NamedTuple):
     discounts: th.Tensor | None = None
 
 
-class LogitsReplayBuffer(ReplayBuffer):
-    """SB3 ``ReplayBuffer`` with ``next_logits`` ``(buffer_size, n_envs, n_actions)``, a float32 tensor.
+class DictLogitsReplayBufferSamples(NamedTuple):
+    """SB3's ``DictReplayBufferSamples`` plus ``next_logits`` ``(batch, n_actions)``."""
+
+    observations: TensorDict
+    actions: th.Tensor
+    next_observations: TensorDict
+    dones: th.Tensor
+    rewards: th.Tensor
+    next_logits: th.Tensor
+    discounts: th.Tensor | None = None
+
+
+class LogitsCache:
+    """The logits cache of a replay buffer: ``next_logits`` ``(buffer_size, n_envs, n_actions)``, float32.
 
     ``next_logits[i, e]`` is ``xi(s')`` of the stored next observation under the *current* policy.
     New rows get the logits the actor computed anyway (:meth:`store_next_logits`); at every policy
@@ -41,34 +60,23 @@ class LogitsReplayBuffer(ReplayBuffer):
     result of a forward pass running concurrently with a gradient step): the buffer waits for them
     only when that row is read.
 
-    With ``optimize_memory_usage=True`` SB3 cannot tell truncations from terminations
-    (``handle_timeout_termination=False``): truncated episodes are then treated as terminated.
-    With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
-    row are those of the observation normalised with the statistics of the moment it was computed.
+    Mixed into an SB3 buffer (first in the bases); the buffer's ``__init__`` calls :meth:`_init_logits`.
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-    ) -> None:
-        if not isinstance(action_space, spaces.Discrete):
-            raise ValueError(f"LogitsReplayBuffer needs a Discrete action space, got {action_space}")
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device=device,
-            n_envs=n_envs,
-            optimize_memory_usage=optimize_memory_usage,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        self.n_actions = int(action_space.n)
+    buffer_size: int
+    n_envs: int
+    pos: int
+    full: bool
+    device: th.device
+    obs_shape: tuple[int, ...]
+    optimize_memory_usage: bool
+    observations: Any
+    next_observations: Any
+    to_torch: Callable[..., th.Tensor]
+    _normalize_obs: Callable[..., Any]
+
+    def _init_logits(self, action_space: spaces.Space) -> None:
+        self.n_actions = int(action_space.n)  # type: ignore[attr-defined]
         self._next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
         self._pending: tuple[int, LazyLogits] | None = None  # (row, logits not computed yet)
 
@@ -108,13 +116,6 @@ class LogitsReplayBuffer(ReplayBuffer):
         else:
             self._next_logits[row] = th.as_tensor(next_logits, device=self.device)
 
-    def stored_next_observations(self) -> np.ndarray:
-        """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
-        n = self.size()
-        if self.optimize_memory_usage:
-            return self.observations[(np.arange(n) + 1) % self.buffer_size]
-        return self.next_observations[:n]
-
     @th.no_grad()
     def refresh_logits(
         self,
@@ -127,24 +128,86 @@ class LogitsReplayBuffer(ReplayBuffer):
         """Apply a policy update to every cached logit (SPEC Sec. 7).
 
         :param update: the EPMD step being applied to the actor.
-        :param q_new: maps a batch of observations (tensor) to the pushed network's Q-values.
+        :param q_new: maps a batch of observations (a tensor, or a dict of them) to the pushed network's Q-values.
         :param q_evicted: the same for the network being evicted (``None`` if nothing is evicted).
         :param env: the ``VecNormalize`` wrapper, if any.
         :param chunk_size: rows evaluated per forward pass.
         """
         n = self.size()
         flat_logits = self.next_logits[:n].view(n * self.n_envs, self.n_actions)  # a view: updated in place
-        next_obs = self.stored_next_observations().reshape(n * self.n_envs, *self.obs_shape)
+        next_obs = self.stored_next_observations()
         for start in range(0, n * self.n_envs, chunk_size):
             rows = slice(start, start + chunk_size)
-            obs = self.to_torch(self._normalize_obs(next_obs[rows], env))
+            obs = self._observations_to_torch(self._normalize_obs(_take_rows(next_obs, rows), env))
             q_old = q_evicted(obs) if update.evicts and q_evicted is not None else None
             flat_logits[rows] = apply_to_logits(flat_logits[rows], update, q_new(obs), q_old)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
-        # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
+    def stored_next_observations(self) -> np.ndarray | dict[str, np.ndarray]:
+        """Next observations of every stored transition, ``(size, n_envs, *obs_shape)`` (a dict of them for Dict spaces)."""
+        raise NotImplementedError
+
+    def _observations_to_torch(self, obs: np.ndarray | dict[str, np.ndarray]) -> Observations:
+        if isinstance(obs, Mapping):
+            return {key: self.to_torch(value) for key, value in obs.items()}
+        return self.to_torch(obs)
+
+    def _next_logits_of(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> th.Tensor:
+        """The cached logits of the sampled (row, env) pairs, waiting for a lazy row that was drawn."""
         if self._pending is not None and np.any(batch_inds == self._pending[0]):
             self.resolve_pending()  # the newest row was drawn: wait for its logits
+        return self._next_logits[
+            th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
+        ]
+
+
+def _take_rows(obs: np.ndarray | dict[str, np.ndarray], rows: slice) -> np.ndarray | dict[str, np.ndarray]:
+    """``rows`` of the flattened ``(size * n_envs, ...)`` view of stored observations (a dict: of each key)."""
+    if isinstance(obs, Mapping):
+        return {key: value.reshape(-1, *value.shape[2:])[rows] for key, value in obs.items()}
+    return obs.reshape(-1, *obs.shape[2:])[rows]
+
+
+class LogitsReplayBuffer(LogitsCache, ReplayBuffer):
+    """SB3 ``ReplayBuffer`` with the logits cache of :class:`LogitsCache`.
+
+    With ``optimize_memory_usage=True`` SB3 cannot tell truncations from terminations
+    (``handle_timeout_termination=False``): truncated episodes are then treated as terminated.
+    With ``VecNormalize``, observations are stored unnormalised (as in SB3) and the cached logits of a
+    row are those of the observation normalised with the statistics of the moment it was computed.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError(f"{type(self).__name__} needs a Discrete action space, got {action_space}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self._init_logits(action_space)
+
+    def stored_next_observations(self) -> np.ndarray:
+        """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
+        n = self.size()
+        if self.optimize_memory_usage:
+            return self.observations[(np.arange(n) + 1) % self.buffer_size]
+        return self.next_observations[:n]
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
+        # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         if self.optimize_memory_usage:
             next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
@@ -158,7 +221,58 @@ class LogitsReplayBuffer(ReplayBuffer):
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
-        next_logits = self._next_logits[
-            th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
-        ]
+        next_logits = self._next_logits_of(batch_inds, env_indices)
         return LogitsReplayBufferSamples(*tuple(map(self.to_torch, data)), next_logits=next_logits)
+
+
+class DictLogitsReplayBuffer(LogitsCache, DictReplayBuffer):
+    """SB3 ``DictReplayBuffer`` (Dict observations) with the logits cache of :class:`LogitsCache`.
+
+    As SB3's, it has no ``optimize_memory_usage`` variant.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError(f"{type(self).__name__} needs a Discrete action space, got {action_space}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self._init_logits(action_space)
+
+    def stored_next_observations(self) -> dict[str, np.ndarray]:
+        """Next observations of every stored transition, ``{key: (size, n_envs, *shape)}``."""
+        n = self.size()
+        return {key: obs[:n] for key, obs in self.next_observations.items()}
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DictLogitsReplayBufferSamples:  # type: ignore[override]
+        # As SB3's DictReplayBuffer._get_samples, with the same env indices for the logits
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        obs = self._normalize_obs({key: o[batch_inds, env_indices, :] for key, o in self.observations.items()}, env)
+        next_obs = self._normalize_obs(
+            {key: o[batch_inds, env_indices, :] for key, o in self.next_observations.items()}, env
+        )
+        # Only dones that are terminations, not time-limit truncations
+        dones = self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])
+        return DictLogitsReplayBufferSamples(
+            observations=self._observations_to_torch(obs),  # type: ignore[arg-type]
+            actions=self.to_torch(self.actions[batch_inds, env_indices]),
+            next_observations=self._observations_to_torch(next_obs),  # type: ignore[arg-type]
+            dones=self.to_torch(dones).reshape(-1, 1),
+            rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)),
+            next_logits=self._next_logits_of(batch_inds, env_indices),
+        )

@@ -20,10 +20,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
-from staq_sb3.buffers import LogitsReplayBuffer, LogitsReplayBufferSamples
+from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
-from staq_sb3.policies import StaQPolicy
-from staq_sb3.stacked import StackedQNet
+from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
+from staq_sb3.stacked import QStack
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
 
@@ -41,7 +41,8 @@ class StaQ(OffPolicyAlgorithm):
     target of the current policy (SPEC Sec. 5). Defaults are the paper's Classic-control column
     (App. H, Table 5; SPEC Sec. 8).
 
-    :param policy: the policy model (``"MlpPolicy"`` or :class:`~staq_sb3.policies.StaQPolicy`).
+    :param policy: the policy model: ``"MlpPolicy"``, ``"CnnPolicy"`` (images, MinAtar grids),
+        ``"MultiInputPolicy"`` (Dict observations) or a :class:`~staq_sb3.policies.StaQPolicy` subclass.
     :param env: the environment (Discrete actions); a registered id is made for you.
     :param learning_rate: Adam learning rate of the critic, or a schedule of the progress remaining.
     :param buffer_size: replay capacity (transitions).
@@ -88,10 +89,14 @@ class StaQ(OffPolicyAlgorithm):
     :param _init_setup_model: build the networks at construction.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": StaQPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
     policy: StaQPolicy
-    replay_buffer: LogitsReplayBuffer
-    actor: StackedQNet
+    replay_buffer: LogitsReplayBuffer | DictLogitsReplayBuffer
+    actor: QStack
 
     def __init__(
         self,
@@ -216,13 +221,13 @@ class StaQ(OffPolicyAlgorithm):
             )
         if self.action_space.n < 2:
             raise ValueError(f"StaQ needs at least 2 actions, got action_space={self.action_space}")
-        if isinstance(self.observation_space, spaces.Dict):
-            raise ValueError("StaQ's MlpPolicy needs a Box/Discrete/MultiBinary observation space, got a Dict space")
+        dict_obs = isinstance(self.observation_space, spaces.Dict)
         if self.replay_buffer_class is None:
-            self.replay_buffer_class = LogitsReplayBuffer
-        elif not issubclass(self.replay_buffer_class, LogitsReplayBuffer):
+            self.replay_buffer_class = DictLogitsReplayBuffer if dict_obs else LogitsReplayBuffer
+        elif not issubclass(self.replay_buffer_class, LogitsCache):
             raise ValueError(
-                f"replay_buffer_class must subclass LogitsReplayBuffer (it stores next-state logits), got {self.replay_buffer_class}"
+                f"replay_buffer_class={self.replay_buffer_class} is invalid: expected a subclass of LogitsReplayBuffer "
+                "(or DictLogitsReplayBuffer for Dict observations): it stores next-state logits"
             )
         self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
         super()._setup_model()
@@ -334,13 +339,13 @@ class StaQ(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        assert isinstance(replay_buffer, LogitsReplayBuffer)
+        assert isinstance(replay_buffer, LogitsCache)
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
-        terminal = np.stack([infos[i]["terminal_observation"] for i in ended]) if ended else None
+        terminal = _stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
         if self._use_overlap(self.overlap_acting):
             # Runs while the critic trains; the next action and any read of this row wait for it
-            future = self._worker().submit(self._next_state_logits, np.array(new_obs), terminal, ended)
+            future = self._worker().submit(self._next_state_logits, _copy_observations(new_obs), terminal, ended)
             self._last_logits = future
             replay_buffer.store_next_logits(lambda: future.result()[1])
         else:
@@ -555,6 +560,18 @@ class StaQ(OffPolicyAlgorithm):
         model = super().load(path, env=env, **kwargs)
         model._last_logits, model._executor, model._loss_sum = None, None, None
         return model
+
+
+def _stack_observations(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
+    """``np.stack`` of observations, key by key for Dict observations."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
+    return np.stack(observations)
+
+
+def _copy_observations(obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+    """A copy of a batch of observations (a dict of arrays for Dict observations)."""
+    return {key: np.array(value) for key, value in obs.items()} if isinstance(obs, dict) else np.array(obs)
 
 
 def _check_staq_save_file(path: str | pathlib.Path) -> None:
