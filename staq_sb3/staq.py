@@ -540,7 +540,7 @@ class StaQ(OffPolicyAlgorithm):
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``; the cached logits move to this model's device."""
         super().load_replay_buffer(path, truncate_last_traj)
-        if not isinstance(self.replay_buffer, LogitsReplayBuffer):
+        if not isinstance(self.replay_buffer, LogitsCache):
             raise ValueError(f"{path} holds a {type(self.replay_buffer).__name__}, not a StaQ LogitsReplayBuffer")
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 

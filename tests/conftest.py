@@ -14,3 +14,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip_slow)
+
+
+@pytest.fixture(params=["mlp", "cnn", "dict", "batchnorm"])
+def template(request: pytest.FixtureRequest):
+    """A policy's network (see ``tests/templates.py``): every stack and policy property runs over each."""
+    from templates import TEMPLATES
+
+    return TEMPLATES[request.param]

@@ -6,7 +6,8 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 
 from staq_sb3 import StaQ
-from staq_sb3.buffers import LogitsReplayBuffer
+from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsReplayBuffer
+from staq_sb3.epmd import apply_to_logits, policy_update
 
 FAST = dict(
     learning_starts=50,
@@ -64,6 +65,30 @@ def test_samples_carry_the_logits_of_their_own_rows():
     batch = buffer.sample(64)
     expected = batch.next_observations[:, :1] * th.tensor([1.0, 2.0, 3.0])
     assert th.allclose(batch.next_logits, expected)
+
+
+def test_dict_buffer_samples_and_refreshes_the_logits_of_their_own_rows():
+    obs_space = spaces.Dict(
+        {"x": spaces.Box(-100, 100, (2,), np.float32), "y": spaces.Box(-100, 100, (1,), np.float32)}
+    )
+    buffer = DictLogitsReplayBuffer(100, obs_space, spaces.Discrete(3), device="cpu", n_envs=2)  # 50 rows
+    for t in range(30):
+        obs = {"x": np.full((2, 2), t, np.float32), "y": np.full((2, 1), -t, np.float32)}
+        next_obs = {"x": obs["x"] + np.array([[0.5], [0.25]], np.float32), "y": obs["y"] - 1}
+        buffer.add(obs, next_obs, np.zeros((2, 1)), np.zeros(2), np.zeros(2), [{}, {}])
+        buffer.store_next_logits(np.repeat(next_obs["x"][:, :1], 3, axis=1) * np.array([1, 2, 3]))
+    batch = buffer.sample(64)
+    assert th.allclose(batch.next_logits, batch.next_observations["x"][:, :1] * th.tensor([1.0, 2.0, 3.0]))
+
+    def q(obs: dict[str, th.Tensor]) -> th.Tensor:  # a "network" reading both keys
+        return (obs["x"][:, :1] + obs["y"]).repeat(1, 3) * th.tensor([0.0, 1.0, 2.0])
+
+    update = policy_update(th.ones(0), tau=0.5, eta=1.0, memory_size=3)
+    before = buffer.next_logits.clone()
+    buffer.refresh_logits(update, q, None, chunk_size=7)  # chunks across rows and envs
+    stored = {k: th.as_tensor(v).reshape(-1, v.shape[-1]) for k, v in buffer.stored_next_observations().items()}
+    expected = apply_to_logits(before[:30].reshape(-1, 3), update, q(stored), None).reshape(30, 2, 3)
+    assert th.allclose(buffer.next_logits[:30], expected) and not th.allclose(expected, before[:30])
 
 
 def test_buffer_rejects_continuous_actions():

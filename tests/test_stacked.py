@@ -1,9 +1,13 @@
+import copy
+import itertools
+
 import pytest
 import torch as th
+from templates import TEMPLATES, randomize
 from torch import nn
 
 from staq_sb3.epmd import apply_to_weights, mirror_descent_coefficients, policy_update
-from staq_sb3.stacked import StackedQNet
+from staq_sb3.stacked import StackedModule, StackedQNet
 
 N_IN, N_ACT, ARCH = 4, 3, [8, 8]
 
@@ -111,7 +115,7 @@ def test_push_rejects_another_architecture():
     stack = StackedQNet(N_IN, N_ACT, ARCH, capacity=2)
     with pytest.raises(ValueError, match="layer"):
         stack.push(nn.Sequential(nn.Linear(N_IN, 16), nn.ReLU(), nn.Linear(16, 8), nn.ReLU(), nn.Linear(8, N_ACT)))
-    with pytest.raises(ValueError, match="capacity"):
+    with pytest.raises(ValueError, match="capacity=0 is invalid"):
         StackedQNet(N_IN, N_ACT, ARCH, capacity=0)
 
 
@@ -142,3 +146,168 @@ def test_weights_are_stored_input_major():
     for i, lin in enumerate(m for m in net if isinstance(m, nn.Linear)):
         w, b = stack.layer(i)
         assert th.equal(w[slot], lin.weight.T) and th.equal(b[slot], lin.bias)
+
+
+# -- every layout, over the template networks (tests/templates.py) ------------------------------------
+def close(a: th.Tensor, b: th.Tensor) -> bool:
+    """Equal up to float32 rounding (a vmapped convolution sums in another order than a single one)."""
+    return th.allclose(a, b, rtol=1e-5, atol=1e-6 * max(1.0, float(b.abs().max())))
+
+
+def pushed_critics(policy, n: int, stack=None, weights=None):
+    """Push ``n`` random critics (eval-mode copies returned, oldest first) on ``stack`` (the actor)."""
+    stack = policy.actor if stack is None else stack
+    critics = []
+    for k in range(n):
+        randomize(policy, seed=100 + k)
+        stack.push(policy.q_net, 1.0 if weights is None else weights[k])
+        critics.append(copy.deepcopy(policy.q_net).eval())
+    return critics
+
+
+def test_layout_follows_the_critic(template):
+    """MLP critics on a parameter-free extractor keep the MLP layout (native kernel); others store whole networks."""
+    policy = template.make_policy()
+    expected = StackedQNet if template.name == "mlp" else StackedModule
+    assert type(policy.actor) is expected and type(policy.q_net_targets) is expected
+    assert policy.q_net_targets.capacity == 2 and policy.actor.capacity == 3
+
+
+@pytest.mark.parametrize("n_pushes", [2, 3, 7])  # below, at and beyond capacity (eviction)
+def test_q_values_equal_the_pushed_networks_in_ring_order(template, n_pushes):
+    policy = template.make_policy(memory_size=3)
+    critics = pushed_critics(policy, n_pushes, weights=[float(k) for k in range(n_pushes)])
+    kept = critics[-3:]
+    obs = template.sample_obs(policy, 6)
+    with th.no_grad():
+        q = policy.actor.q_values(policy.features(obs))
+        assert q.shape == (len(kept), 6, 3) and len(policy.actor) == len(kept)
+        assert policy.actor.weights.tolist() == [float(k) for k in range(n_pushes)][-3:]
+        for j, critic in enumerate(kept):
+            assert close(q[j], critic(obs)), j
+            slot = policy.actor.slot_order()[j]
+            assert close(policy.actor.slot_q_values(slot, policy.features(obs)), critic(obs))
+        assert close(policy.actor(policy.features(obs)), th.einsum("m,mba->ba", policy.actor.weights, q))
+
+
+@pytest.mark.parametrize("weight_correction", [True, False])
+def test_logits_equal_closed_form_for_every_layout(template, weight_correction):
+    tau, eta, M = 0.4, 3.0, 3
+    policy = template.make_policy(memory_size=M)
+    critics = []
+    for k in range(5):
+        update = policy_update(
+            policy.actor.weights, tau=tau, eta=eta, memory_size=M, weight_correction=weight_correction
+        )
+        randomize(policy, seed=k)
+        policy.actor.apply_policy_update(update, policy.q_net)
+        critics.append(copy.deepcopy(policy.q_net).eval())
+    obs = template.sample_obs(policy, 4)
+    alpha, beta = mirror_descent_coefficients(tau, eta)
+    with th.no_grad():
+        total = sum(beta**i * net(obs) for i, net in enumerate(reversed(critics[-M:])))
+        expected = (alpha / (1 - beta**M) if weight_correction else alpha) * total
+        assert close(policy.logits(obs), expected)
+
+
+def test_stored_networks_run_in_eval_mode_with_the_pushed_buffers():
+    """A BatchNorm/Dropout critic pushed in train mode is stored with its running statistics and runs in eval mode."""
+    template = TEMPLATES["batchnorm"]
+    policy = template.make_policy()
+    randomize(policy, seed=0)
+    obs = template.sample_obs(policy, 8)
+    policy.set_training_mode(True)
+    with th.no_grad():
+        policy.q_net(obs)  # train mode: the running statistics move
+        policy.actor.push(policy.q_net)
+        stored = copy.deepcopy(policy.q_net).eval()
+        policy.q_net(obs)  # they move again after the push: the stack keeps its copy
+        policy.train(True)  # nn.Module.train on the whole policy does not reach the stored networks
+        q1, q2 = (policy.actor.q_values(policy.features(obs))[0] for _ in range(2))
+        assert th.equal(q1, q2)  # no dropout
+        assert close(q1, stored(obs)) and q1.abs().max() > 0.1
+        batch_norm = next(m for m in stored.modules() if isinstance(m, nn.BatchNorm1d))
+        assert int(batch_norm.num_batches_tracked) == 1
+        assert not close(q1, policy.q_net.eval()(obs))  # the online critic's statistics moved on
+
+
+def test_module_stack_holds_every_parameter_and_buffer():
+    policy = TEMPLATES["batchnorm"].make_policy()
+    stored = {k for k in policy.actor.state_dict() if k.startswith("slot__")}
+    expected = {"slot__" + k.replace(".", "__") for k in policy.q_net.state_dict()}
+    assert stored == expected and any("running_var" in k for k in stored)
+
+
+def test_state_dict_restores_the_whole_stack_for_every_layout(template):
+    policy = template.make_policy(memory_size=3)
+    pushed_critics(policy, 5, weights=[0.1 * k for k in range(5)])
+    clone = template.make_policy(memory_size=3, seed=1).actor
+    clone.load_state_dict(policy.actor.state_dict())
+    assert len(clone) == 3 and clone.slot_order() == policy.actor.slot_order()
+    obs = template.sample_obs(policy, 4)
+    with th.no_grad():
+        assert th.equal(clone(policy.features(obs)), policy.actor(policy.features(obs)))
+    assert clone.push(policy.q_net) == policy.actor.push(policy.q_net)
+
+
+def test_push_writes_in_place_for_every_layout(template):
+    policy = template.make_policy(memory_size=2)
+    ptrs = [t.data_ptr() for t in policy.actor.buffers()]
+    pushed_critics(policy, 3)
+    assert [t.data_ptr() for t in policy.actor.buffers()] == ptrs
+
+
+def test_stack_memory_is_the_raw_bytes_of_its_networks(template):
+    """Stack bytes / raw bytes (parameters and buffers) of M networks <= 1.1 (issue 11)."""
+    M = 20
+    policy = template.make_policy(memory_size=M)
+    stored = policy.actor if isinstance(policy.actor, StackedModule) else policy.q_net.q_net
+    raw = M * sum(t.numel() * t.element_size() for t in itertools.chain(stored.parameters(), stored.buffers()))
+    if isinstance(policy.actor, StackedModule):
+        raw = M * sum(t.numel() * t.element_size() for t in policy.q_net.state_dict().values())
+    stack = sum(t.numel() * t.element_size() for t in policy.actor.buffers())
+    assert raw <= stack <= 1.1 * raw
+
+
+@pytest.mark.parametrize(
+    ("count", "pos", "message"),
+    [(4, 0, "count=4"), (-1, 0, "count=-1"), (3, 3, "pos=3"), (3, -1, "pos=-1"), (1, 2, "pos=2")],
+)
+def test_corrupt_ring_state_is_refused_and_leaves_the_stack_as_it_was(template, count, pos, message):
+    """count > capacity, pos out of range, or pos != count below capacity: ValueError on load (issue 12)."""
+    policy = template.make_policy(memory_size=3)
+    pushed_critics(policy, 2)
+    state = policy.actor.state_dict()
+    before = {k: v.clone() for k, v in state.items()}
+    state["count"], state["pos"] = th.tensor(count), th.tensor(pos)
+    pushed_critics(policy, 1, stack=template.make_policy(memory_size=3).actor)  # another stack, unaffected
+    with pytest.raises(ValueError, match=message):
+        policy.actor.load_state_dict({**before, **{k: state[k] for k in ("count", "pos")}})
+    assert len(policy.actor) == 2 and all(th.equal(v, before[k]) for k, v in policy.actor.state_dict().items())
+
+
+def test_state_dict_of_another_layout_version_fails_to_load(template):
+    policy = template.make_policy()
+    state = policy.actor.state_dict()
+    state["layout_version"] = th.tensor(1)
+    with pytest.raises(ValueError, match="layout_version 1"):
+        policy.actor.load_state_dict(state)
+
+
+def test_mlp_and_module_stacks_refuse_each_others_state():
+    mlp, module = TEMPLATES["mlp"].make_policy().actor, TEMPLATES["batchnorm"].make_policy().actor
+    with pytest.raises(ValueError, match="layout_version"):
+        module.load_state_dict(mlp.state_dict())
+    with pytest.raises(ValueError, match="layout_version"):
+        mlp.load_state_dict(module.state_dict())
+
+
+def test_module_stack_rejects_a_network_of_another_architecture():
+    policy = TEMPLATES["cnn"].make_policy()
+    other = TEMPLATES["cnn"].make_policy().q_net
+    other.q_net[-1] = nn.Linear(other.q_net[-1].in_features, 5)
+    with pytest.raises(ValueError, match="shape"):
+        policy.actor.push(other)
+    with pytest.raises(ValueError, match="missing"):
+        policy.actor.push(TEMPLATES["batchnorm"].make_policy().q_net)
+    assert len(policy.actor) == 0
