@@ -113,3 +113,39 @@ MinAtar/Seaquest-v1:
 
 MinAtar/SpaceInvaders-v1:
   <<: *minatar
+
+# === Atari (not in the paper: it has no Atari column) ===
+# RL-Zoo uses this entry for any Atari id (e.g. BreakoutNoFrameskip-v4, ALE/Breakout-v5), as its own
+# `atari` entries: needs ale-py (pip install -e ".[atari]"). Where each value comes from:
+#   zoo  = rl_zoo3/hyperparams/dqn.yml, key `atari` (SB3 DQN's tuned Atari setting);
+#   T5   = paper Table 5, column MinAtar (the paper's closest domain: images, rewards in {0, 1} like
+#          AtariWrapper's clipped rewards).
+# Memory: a 100K replay of 4x84x84 uint8 frames is ~5.6 GB (obs + next obs, as the zoo's DQN), and the
+# M=300 stack of NatureCNN critics ~2 GB in float32 (README, "Networks"); a smaller memory_size halves it.
+atari:
+  env_wrapper:
+    - stable_baselines3.common.atari_wrappers.AtariWrapper   # zoo
+  frame_stack: 4                          # zoo
+  policy: 'CnnPolicy'                     # zoo (NatureCNN; net_arch [] after it, as SB3's DQN)
+  n_timesteps: !!float 1e7                # zoo
+  buffer_size: 100000                     # zoo
+  learning_rate: !!float 1e-4             # zoo (= Table 5's 0.0001)
+  batch_size: 32                          # zoo
+  learning_starts: 100000                 # zoo
+  target_update_interval: 1000            # zoo (gradient steps between hard target updates)
+  train_freq: 4                           # zoo
+  gradient_steps: 1                       # zoo
+  optimize_memory_usage: false            # zoo
+  gamma: 0.99                             # zoo / T5
+  memory_size: 300                        # T5: Memory size (M) 300
+  policy_update_interval: 5000            # T5: Policy update interval 5000 (environment steps)
+  target_agg: 'mean'                      # T5: Ensembling mode mean
+  epsilon: 0.05                           # T5: Epsilon 0.05 (epsilon-softmax)
+  reward_scale: 200.0                     # T5: Reward scale 200 (MinAtar)
+  kl_weight: 20.0                         # T5: KL weight (eta) 20
+  ent_weight_initial: 2.0                 # T5: Initial scaled ent. weight 2.0
+  ent_weight_final: 0.4                   # T5: Final scaled ent. weight 0.4
+  ent_decay_steps: 1000000                # T5: Decay steps 1M
+  behavior: 'epsilon_softmax'             # paper Sec. 6
+  weight_correction: true                 # paper Eq. 13-14
+  target_estimate: 'sample'               # paper Sec. 6: one sampled a'

@@ -282,3 +282,27 @@ def register_envs() -> None:
             kwargs={"game": game, "use_minimal_action_set": True},
             max_episode_steps=PAPER_TIME_LIMIT,
         )
+
+
+ATARI_INSTALL = 'pip install -e ".[atari]"'
+"""How to get Atari: ale-py, the optional ``atari`` extra of setup.cfg."""
+
+
+def is_atari_id(env_id: str) -> bool:
+    """An ALE id: ``ALE/<Game>-v5``, ``<Game>NoFrameskip-v4``, ``<Game>Deterministic-v4`` (and v0)."""
+    return env_id.startswith("ALE/") or "NoFrameskip-v" in env_id or "Deterministic-v" in env_id
+
+
+def check_atari_available(env_id: str) -> None:
+    """Raise ``ModuleNotFoundError`` with the install command when ``env_id`` is an Atari game and ale-py is missing.
+
+    With ale-py installed, importing it registers the ids in Gymnasium (ale-py >= 0.9).
+    """
+    if env_id in gym.registry or not is_atari_id(env_id):
+        return
+    try:
+        import ale_py  # noqa: F401  (registers the ALE ids)
+    except ModuleNotFoundError as error:
+        raise ModuleNotFoundError(
+            f"env_id={env_id!r} is an Atari game and needs ale-py, which is not installed: {ATARI_INSTALL}"
+        ) from error

@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
+from staq_sb3.envs import check_atari_available
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack
@@ -155,6 +156,8 @@ class StaQ(OffPolicyAlgorithm):
             overlap_acting=overlap_acting,
             overlap_targets=overlap_targets,
         )
+        if isinstance(env, str):
+            check_atari_available(env)  # a clear message when ale-py is missing
         super().__init__(
             policy,
             env,

@@ -241,6 +241,18 @@ def _patch_utils(module: Any, strict: bool) -> None:
         register_envs()
     except Exception as exc:
         _fail(strict, "staq_sb3: registering the staq_sb3 environments failed", exc)
+    _warn_if_atari_is_missing(sys.argv)
+
+
+def _warn_if_atari_is_missing(argv: list[str]) -> None:
+    """RL-Zoo's train script says only "not found in gym registry" for an Atari id without ale-py: say why."""
+    from staq_sb3.envs import check_atari_available
+
+    if "--env" in argv[:-1]:
+        try:
+            check_atari_available(argv[argv.index("--env") + 1])
+        except ModuleNotFoundError as exc:
+            warnings.warn(str(exc), RuntimeWarning, stacklevel=2)
 
 
 def _patch_hyperparams_opt(module: Any, strict: bool) -> None:

@@ -251,3 +251,18 @@ def test_paper_time_limit_keeps_a_tighter_inner_limit_and_validates_its_argument
         PaperTimeLimit(inner, max_episode_steps=0)
     with pytest.raises(TypeError, match="max_episode_steps"):
         PaperTimeLimit(inner, max_episode_steps=5e3)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("env_id", ["BreakoutNoFrameskip-v4", "ALE/Pong-v5"])
+def test_atari_id_without_ale_py_names_the_extra_to_install(env_id, monkeypatch):
+    import sys
+
+    from staq_sb3 import StaQ, zoo
+
+    monkeypatch.setitem(sys.modules, "ale_py", None)  # as if ale-py were not installed
+    if env_id in gym.registry:
+        monkeypatch.delitem(gym.registry, env_id)
+    with pytest.raises(ModuleNotFoundError, match=r'ale-py.*pip install -e "\.\[atari\]"'):
+        StaQ("CnnPolicy", env_id)
+    with pytest.warns(RuntimeWarning, match=r"\[atari\]"):  # the zoo's train script, before its own error
+        zoo._warn_if_atari_is_missing(["train.py", "--algo", "staq", "--env", env_id])

@@ -106,9 +106,11 @@ def _accepted_args(algo: str) -> frozenset[str]:
     return frozenset(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env"}
 
 
-def _load(algo: str) -> dict[str, dict[str, Any]]:
+def _load(algo: str, family_defaults: bool = False) -> dict[str, dict[str, Any]]:
+    """The entries of ``<algo>.yml`` by env id; with ``family_defaults``, RL-Zoo's family keys too (``atari``)."""
     with open(HYPERPARAMS_DIR / f"{algo}.yml") as file:
-        return yaml.safe_load(file)
+        config = yaml.safe_load(file)
+    return config if family_defaults else {key: value for key, value in config.items() if key != "atari"}
 
 
 def _is_number(text: str) -> bool:
@@ -241,3 +243,43 @@ def test_algorithm_constructs_from_the_entry(algo: str, env_id: str) -> None:
         env = get_wrapper_class(entry)(gym.make(env_id))
         model = cls(entry["policy"], env, device="cpu", **kwargs)
     assert model.gamma == 0.99
+
+
+def test_staq_atari_entry_is_the_zoos_dqn_atari_setting_with_table_5_minatar_values() -> None:
+    """No Atari column in the paper: RL-Zoo's DQN `atari` defaults plus StaQ's knobs from Table 5 (MinAtar)."""
+    import rl_zoo3
+
+    entry = _load("staq", family_defaults=True)["atari"]
+    with open(Path(rl_zoo3.__file__).parent / "hyperparams" / "dqn.yml") as file:
+        zoo = yaml.safe_load(file)["atari"]
+    shared = ("env_wrapper", "frame_stack", "policy", "n_timesteps", "buffer_size", "learning_rate", "batch_size")
+    shared += ("learning_starts", "target_update_interval", "train_freq", "gradient_steps", "optimize_memory_usage")
+    assert {key: entry[key] for key in shared} == {key: zoo[key] for key in shared}
+    minatar = _load("staq")[MINATAR_ENVS[1]]
+    for key in ("memory_size", "policy_update_interval", "kl_weight", "reward_scale", "ent_decay_steps", "epsilon"):
+        assert entry[key] == minatar[key], key
+    assert set(entry) - ZOO_ONLY_KEYS <= _accepted_args("staq")
+
+
+def test_staq_cnn_file_is_the_minatar_column_with_cnn_policy() -> None:
+    with open(HYPERPARAMS_DIR / "staq_cnn.yml") as file:
+        cnn = yaml.safe_load(file)
+    mlp = _load("staq")
+    assert set(cnn) == set(MINATAR_ENVS)
+    for env_id, entry in cnn.items():
+        assert entry["policy"] == "CnnPolicy" and _algo_kwargs(entry)["policy_kwargs"] == {"net_arch": []}
+        assert {k: v for k, v in entry.items() if k not in ("policy", "policy_kwargs")} == {
+            k: v for k, v in mlp[env_id].items() if k not in ("policy", "policy_kwargs")
+        }
+
+
+def test_staq_cnn_entry_constructs_a_minatar_cnn() -> None:
+    from rl_zoo3.utils import get_wrapper_class
+
+    from staq_sb3 import MinAtarCNN, StaQ
+
+    with open(HYPERPARAMS_DIR / "staq_cnn.yml") as file:
+        entry = yaml.safe_load(file)[MINATAR_ENVS[1]]
+    kwargs = {**_algo_kwargs(entry), "buffer_size": 1000, "memory_size": 3}
+    model = StaQ(entry["policy"], get_wrapper_class(entry)(gym.make(MINATAR_ENVS[1])), device="cpu", **kwargs)
+    assert isinstance(model.q_net.features_extractor, MinAtarCNN)
