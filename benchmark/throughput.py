@@ -13,7 +13,12 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
    ``overlap_targets`` off: one core, as DQN) / DQN;
 4. resident memory of StaQ M = 300 and DQN (fresh subprocesses), stack bytes / raw weight bytes;
 5. on CUDA only: deterministic acting steps/s on DiscreteHopper-v4 (paper DQN: 1460, StaQ: 640),
-   training M = 300 / M = 1, and device-to-host synchronisations per training step.
+   training M = 300 / M = 1, and device-to-host synchronisations per training step;
+6. ``--only conv`` (not in the default run): whole-network stacks (issue 11) of M = 300 MinAtar-sized CNNs
+   (MinAtarCNN on 10x10x4) and NatureCNNs (4x84x84, ~2 GB): stack bytes / raw bytes, acting forward
+   (batch 1 and 8) / the time to read the stack's bytes, and ``learn()`` steps/s of StaQ CnnPolicy
+   M = 300 / SB3 DQN with the same MinAtarCNN network on MinAtar/Breakout (NatureCNN ``learn()`` is
+   not timed: on a CPU a step of 300 NatureCNNs takes seconds).
 
 Timings are medians of repeats interleaved between the compared programs, so that a noisy machine
 slows both. Nothing here is a unit test: read the ratios, not the seconds.
@@ -36,6 +41,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
@@ -43,7 +49,8 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_device
 
 import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
-from staq_sb3 import StaQ, kernels
+from staq_sb3 import MinAtarCNN, StaQ, kernels
+from staq_sb3.policies import CnnPolicy, StaQPolicy
 from staq_sb3.stacked import StackedQNet
 
 ENV_ID = "DiscreteHopper-v4"
@@ -365,6 +372,114 @@ def gpu_training(device: th.device, steps: int) -> list[Result]:
     ]
 
 
+# -- 6. conv stacks (issue 11): whole-network stacks of MinAtar-sized CNNs and NatureCNN ----------
+MINATAR_ENV_ID = "MinAtar/Breakout-v1"  # 10x10x4 grid in {0, 1}, 3 actions
+
+
+def conv_policy(kind: str, memory_size: int, device: th.device) -> StaQPolicy:
+    """A full stack of ``memory_size`` critics: ``"minatar"`` (MinAtarCNN on 10x10x4: conv 16, 128 units)
+    or ``"nature"`` (NatureCNN on 4x84x84, Atari's frame stack, 6 actions)."""
+    if kind == "minatar":
+        space: spaces.Box = spaces.Box(0, 1, (10, 10, 4), bool)
+        n_actions = 3
+    else:
+        space, n_actions = spaces.Box(0, 255, (4, 84, 84), np.uint8), 6
+    policy = CnnPolicy(space, spaces.Discrete(n_actions), lambda _: 1e-4, memory_size=memory_size).to(device)
+    for _ in range(memory_size):
+        policy.actor.push(policy.q_net, 1.0 / memory_size)
+    return policy
+
+
+def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...]) -> list[Result]:
+    results = []
+    sync = device_sync(device)
+    for kind in kinds:
+        policy = conv_policy(kind, 300, device)
+        n_bytes = sum(t.numel() * t.element_size() for t in policy.actor.buffers())
+        raw = 300 * sum(t.numel() * t.element_size() for t in policy.q_net.state_dict().values())
+        buffer = th.randn(n_bytes // 4, device=device)
+        name = {"minatar": "MinAtar-sized CNN", "nature": "NatureCNN"}[kind]
+        results.append(
+            Result(
+                f"stack bytes / raw bytes of M=300 networks, {name}",
+                n_bytes / raw,
+                1.1,
+                "<=",
+                f"{n_bytes / 1e6:.0f} MB for {raw / 1e6:.0f} MB of parameters and buffers",
+            )
+        )
+        for batch in (1, 8):
+            space = policy.observation_space
+            obs = th.as_tensor(np.stack([space.sample() for _ in range(batch)]), device=device)
+            with th.no_grad():
+                times = interleaved(
+                    {
+                        "forward": lambda: median_time(lambda: policy.logits(obs), repeats, sync),
+                        "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
+                    },
+                    rounds=3 if kind == "nature" else 10,
+                )
+            results.append(
+                Result(
+                    f"acting forward, batch {batch}, M=300, {name} / bandwidth floor",
+                    times["forward"] / times["read"],
+                    2.0 if kind == "minatar" else None,
+                    "<=",
+                    f"forward (vmap of functional_call) {times['forward'] * 1e3:.1f} ms; reading {n_bytes / 1e6:.0f} MB "
+                    f"{times['read'] * 1e3:.1f} ms ({n_bytes / times['read'] / 1e9:.1f} GB/s)",
+                )
+            )
+    return results
+
+
+def fill_image_buffer(model: StaQ | DQN, n: int) -> None:
+    """``fill_buffer`` for image/grid observations: random {0, 1} grids, random actions."""
+    buffer = model.replay_buffer
+    rng = np.random.default_rng(0)
+    rows = n // buffer.n_envs
+    for array in (buffer.observations, buffer.next_observations):
+        array[:rows] = rng.random(array[:rows].shape) < 0.1
+    buffer.actions[:rows] = rng.integers(0, int(model.action_space.n), size=buffer.actions[:rows].shape)
+    buffer.pos, buffer.full = rows % buffer.buffer_size, rows >= buffer.buffer_size
+
+
+def conv_learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]:
+    """StaQ CnnPolicy (MinAtarCNN) M=300 / SB3 DQN with the same network, MinAtar/Breakout, paper settings."""
+    common = dict(
+        learning_rate=1e-4,
+        buffer_size=50_000,
+        learning_starts=1000,
+        batch_size=256,
+        train_freq=1,
+        gradient_steps=1,
+        target_update_interval=200,
+        policy_kwargs=dict(features_extractor_class=MinAtarCNN, net_arch=[]),
+        device=device,
+        seed=0,
+    )
+    staq = StaQ("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), memory_size=300, **common)  # type: ignore[arg-type]
+    staq.set_logger(Logger(None, []))
+    for _ in range(300):
+        staq.actor.push(staq.q_net, 1.0 / 300)
+    models: dict[str, StaQ | DQN] = {
+        "StaQ CNN M=300": staq,
+        "DQN": DQN("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), **common),  # type: ignore[arg-type]
+    }
+    for model in models.values():
+        fill_image_buffer(model, 50_000)
+        model.learn(1500)
+    rates = interleaved({name: (lambda m=m: learn_rate(m, steps)) for name, m in models.items()}, rounds)
+    return [
+        Result(
+            "learn() steps/s, n_envs=1, MinAtar-sized CNN: StaQ M=300 / DQN",
+            rates["StaQ CNN M=300"] / rates["DQN"],
+            0.5,
+            ">=",
+            f"StaQ {rates['StaQ CNN M=300']:.0f} steps/s, DQN {rates['DQN']:.0f} steps/s (MinAtarCNN, batch 256)",
+        )
+    ]
+
+
 def report(results: list[Result], header: str) -> str:
     lines = [header, "", "| target | measured | goal | met | detail |", "|---|---|---|---|---|"]
     for r in results:
@@ -392,7 +507,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the issue's figures: 1)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and steps (a smoke run, noisier)")
-    parser.add_argument("--only", nargs="*", default=None, help="sections: acting update learn memory gpu")
+    parser.add_argument(
+        "--only", nargs="*", default=None, help="sections: acting update learn memory gpu conv (conv only if named)"
+    )
     parser.add_argument("--out", default=None, help="also write the markdown table (and a .json beside it) here")
     args = parser.parse_args(argv)
 
@@ -414,6 +531,13 @@ def main(argv: list[str] | None = None) -> None:
     ]
     if device.type == "cuda":
         steps_run += [("gpu", lambda: gpu_acting(device, 2000) + gpu_training(device, steps))]
+    # conv stacks (NatureCNN M=300 holds ~2 GB): run when named, e.g. --only conv
+    steps_run += [
+        (
+            "conv",
+            lambda: conv_acting(device, repeats, ("minatar", "nature")) + conv_learn_throughput(device, steps, rounds),
+        )
+    ]
     for name, fn in steps_run:
         if name not in sections:
             continue

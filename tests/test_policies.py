@@ -219,3 +219,14 @@ def test_batchnorm_extractor_is_a_supported_custom_extractor():
     policy = MlpPolicy(VECTOR, spaces.Discrete(3), lambda _: 1e-3, features_extractor_class=BatchNormExtractor)
     randomize(policy, 0)
     assert isinstance(policy.actor, StackedModule) and not policy.stores_mlps
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("name", ["cnn", "dict", "batchnorm"])
+def test_whole_network_stacks_train_on_cuda(name):
+    template = TEMPLATES[name]
+    model = make_model(template, device="cuda").learn(70)
+    assert all(t.is_cuda for t in model.actor.buffers()) and len(model.actor) == 2
+    obs = stored_next_observations(model)
+    with th.no_grad():
+        assert close(model.replay_buffer.next_logits[: model.replay_buffer.size(), 0], model.policy.logits(obs))
