@@ -408,14 +408,15 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...]) -> list
                 f"{n_bytes / 1e6:.0f} MB for {raw / 1e6:.0f} MB of parameters and buffers",
             )
         )
+        n = max(3, repeats // 4) if kind == "nature" else repeats  # a NatureCNN stack's forward takes ~1 s on a CPU
         for batch in (1, 8):
             space = policy.observation_space
             obs = th.as_tensor(np.stack([space.sample() for _ in range(batch)]), device=device)
             with th.no_grad():
                 times = interleaved(
                     {
-                        "forward": lambda: median_time(lambda: policy.logits(obs), repeats, sync),
-                        "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
+                        "forward": lambda: median_time(lambda: policy.logits(obs), n, sync),
+                        "read": lambda: median_time(lambda: buffer.sum(), n, sync),
                     },
                     rounds=3 if kind == "nature" else 10,
                 )

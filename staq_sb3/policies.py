@@ -7,6 +7,7 @@ the subclasses only change the default features extractor.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -163,11 +164,13 @@ class StaQPolicy(BasePolicy):
         extractor = self.q_net.features_extractor
         was_training = extractor.training
         extractor.train(False)
+        space = copy.deepcopy(self.observation_space)  # sampled here: the env's space keeps its random state
+        space.seed(0)
         try:
             for n in (1, 3):
-                samples = [self.observation_space.sample() for _ in range(n)]
-                if isinstance(self.observation_space, spaces.Dict):
-                    batch: Any = {key: np.stack([s[key] for s in samples]) for key in self.observation_space.spaces}
+                samples = [space.sample() for _ in range(n)]
+                if isinstance(space, spaces.Dict):
+                    batch: Any = {key: np.stack([s[key] for s in samples]) for key in space.spaces}
                 else:
                     batch = np.stack(samples)
                 obs, _ = self.obs_to_tensor(batch)

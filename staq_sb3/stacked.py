@@ -277,8 +277,8 @@ def _slot_name(name: str) -> str:
 class StackedModule(QStack):
     """The generic layout: a ring of up to ``capacity`` whole networks of any architecture.
 
-    Every floating-point parameter and every buffer of the template (e.g. BatchNorm's running
-    statistics) is stored as one buffer ``slot__<name>`` of shape ``(capacity, *shape)``; a push copies
+    Every parameter and every buffer of the template (e.g. BatchNorm's running statistics and
+    ``num_batches_tracked``) is stored as one buffer ``slot__<name>`` of shape ``(capacity, *shape)``; a push copies
     them all from the pushed network (matched by name). The networks are evaluated together with
     ``torch.func.vmap`` over ``functional_call`` of the template, which is kept in eval mode (stored
     networks are frozen: BatchNorm uses its running statistics, Dropout is off) and outside the module
@@ -299,8 +299,7 @@ class StackedModule(QStack):
         super().__init__(n_actions, capacity)
         self.chunk_size = chunk_size
         template = copy.deepcopy(template).eval().requires_grad_(False)
-        self._names: list[tuple[str, str]] = []  # (name in the network, buffer name here)
-        self._n_params = 0
+        self._names: list[tuple[str, str]] = []  # (name in the network, buffer name here), parameters first
         for name, tensor in itertools.chain(template.named_parameters(), template.named_buffers()):
             self.register_buffer(_slot_name(name), tensor.new_zeros(capacity, *tensor.shape))
             self._names.append((name, _slot_name(name)))
