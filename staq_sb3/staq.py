@@ -224,13 +224,14 @@ class StaQ(OffPolicyAlgorithm):
             )
         if self.action_space.n < 2:
             raise ValueError(f"StaQ needs at least 2 actions, got action_space={self.action_space}")
-        dict_obs = isinstance(self.observation_space, spaces.Dict)
+        # SB3's choice of buffer (Dict observations: DictReplayBuffer), with the logits cache
+        buffer_class = DictLogitsReplayBuffer if isinstance(self.observation_space, spaces.Dict) else LogitsReplayBuffer
         if self.replay_buffer_class is None:
-            self.replay_buffer_class = DictLogitsReplayBuffer if dict_obs else LogitsReplayBuffer
-        elif not issubclass(self.replay_buffer_class, LogitsCache):
+            self.replay_buffer_class = buffer_class
+        elif not issubclass(self.replay_buffer_class, buffer_class):
             raise ValueError(
-                f"replay_buffer_class={self.replay_buffer_class} is invalid: expected a subclass of LogitsReplayBuffer "
-                "(or DictLogitsReplayBuffer for Dict observations): it stores next-state logits"
+                f"replay_buffer_class={self.replay_buffer_class} is invalid: expected a subclass of "
+                f"{buffer_class.__name__} for this observation space (it stores next-state logits)"
             )
         self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
         super()._setup_model()

@@ -14,6 +14,7 @@ from templates import GRID, TEMPLATES, VECTOR, BatchNormExtractor, TinyEnv, rand
 from torch import nn
 
 from staq_sb3 import MinAtarCNN, StaQ
+from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsReplayBuffer
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 from staq_sb3.stacked import StackedModule, StackedQNet
 
@@ -184,6 +185,14 @@ def test_mlp_policy_on_a_dict_space_names_multi_input_policy():
         StaQ("MlpPolicy", TinyEnv(space), **FAST)
     with pytest.raises(ValueError, match="use MultiInputPolicy"):  # the policy alone refuses it too
         MlpPolicy(space, spaces.Discrete(3), lambda _: 1e-3, memory_size=1)
+
+
+def test_replay_buffer_class_must_match_the_observation_space():
+    space = spaces.Dict({"a": VECTOR})
+    with pytest.raises(ValueError, match="replay_buffer_class=.*DictLogitsReplayBuffer"):
+        StaQ("MultiInputPolicy", TinyEnv(space), **FAST, replay_buffer_class=LogitsReplayBuffer)
+    with pytest.raises(ValueError, match="replay_buffer_class=.*expected a subclass of LogitsReplayBuffer"):
+        StaQ("MlpPolicy", TinyEnv(VECTOR), **FAST, replay_buffer_class=DictLogitsReplayBuffer)
 
 
 class ShapeChangingExtractor(BaseFeaturesExtractor):
