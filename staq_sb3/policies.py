@@ -183,6 +183,12 @@ class StaQPolicy(BasePolicy):
         finally:
             extractor.train(was_training)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        # The stacks' checks run before any child (the critic first) is loaded: a refused file changes nothing
+        self.actor.check_state_dict(state_dict, prefix + "actor.")
+        self.q_net_targets.check_state_dict(state_dict, prefix + "q_net_targets.")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def features(self, obs: PyTorchObs) -> StackInput:
         """What the stacks take: the extracted features ``(batch, features_dim)`` when they store MLPs, else
         the preprocessed observations (SB3's ``preprocess_obs``: images / 255, one-hot, a dict for Dict spaces)."""

@@ -90,14 +90,18 @@ class QStack(nn.Module):
         raise NotImplementedError
 
     # -- ring bookkeeping ------------------------------------------------------------------
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+    def check_state_dict(self, state_dict: Mapping[str, th.Tensor], prefix: str = "") -> None:
+        """Refuse (``ValueError``) a state dict of another layout or with ``count`` / ``pos`` out of range.
+
+        Called by ``load_state_dict`` before anything is copied, and by a parent module (the policy) before
+        it loads any of its children, so that a refused file changes nothing.
+        """
         version = state_dict.get(prefix + "layout_version")
         if version is not None and int(version) != self.LAYOUT:
             raise ValueError(
                 f"stacked Q-network saved with layout_version {int(version)}, this code reads {self.LAYOUT}"
             )
         count, pos = state_dict.get(prefix + "count"), state_dict.get(prefix + "pos")
-        # Checked before anything is copied: a refused state dict leaves the stack as it was
         if count is not None and not 0 <= int(count) <= self.capacity:
             raise ValueError(f"count={int(count)} is invalid: expected an integer in [0, capacity={self.capacity}]")
         if pos is not None and not 0 <= int(pos) < self.capacity:
@@ -107,6 +111,9 @@ class QStack(nn.Module):
                 f"pos={int(pos)} is invalid: a stack holding count={int(count)} < capacity={self.capacity} "
                 f"networks writes next at pos=count"
             )
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        self.check_state_dict(state_dict, prefix)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._pos = int(self.pos)
         self._count = int(self.count)

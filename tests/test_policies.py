@@ -239,3 +239,21 @@ def test_whole_network_stacks_train_on_cuda(name):
     obs = stored_next_observations(model)
     with th.no_grad():
         assert close(model.replay_buffer.next_logits[: model.replay_buffer.size(), 0], model.policy.logits(obs))
+
+
+def test_a_model_refuses_parameters_with_a_corrupt_stack_and_keeps_its_own(template):
+    """Issue 12: ``count > capacity`` or ``pos`` out of range, through SB3's ``set_parameters`` (as ``load``)."""
+    model = make_model(template)
+    model.actor.push(model.q_net, 1.0)
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    randomize(model.policy, seed=0)
+    other = {k: v.clone() for k, v in model.policy.state_dict().items()}  # another critic: nothing may load
+    model.policy.load_state_dict(before)
+    for key, value in (("actor.count", 3), ("actor.pos", 2), ("q_net_targets.pos", -1)):
+        corrupt = {**other, key: th.tensor(value)}
+        with pytest.raises(ValueError, match=f"{key.split('.')[1]}={value} is invalid"):
+            model.set_parameters({"policy": corrupt})
+        after = model.policy.state_dict()
+        assert all(th.equal(after[k], before[k]) for k in before), key
+    assert len(model.actor) == 1
+    model.learn(30)  # still trains
