@@ -390,18 +390,18 @@ def conv_policy(kind: str, memory_size: int, device: th.device) -> StaQPolicy:
     return policy
 
 
-def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...]) -> list[Result]:
+def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_size: int = 300) -> list[Result]:
     results = []
     sync = device_sync(device)
     for kind in kinds:
-        policy = conv_policy(kind, 300, device)
+        policy = conv_policy(kind, memory_size, device)
         n_bytes = sum(t.numel() * t.element_size() for t in policy.actor.buffers())
-        raw = 300 * sum(t.numel() * t.element_size() for t in policy.q_net.state_dict().values())
+        raw = memory_size * sum(t.numel() * t.element_size() for t in policy.q_net.state_dict().values())
         buffer = th.randn(n_bytes // 4, device=device)
         name = {"minatar": "MinAtar-sized CNN", "nature": "NatureCNN"}[kind]
         results.append(
             Result(
-                f"stack bytes / raw bytes of M=300 networks, {name}",
+                f"stack bytes / raw bytes of M={memory_size} networks, {name}",
                 n_bytes / raw,
                 1.1,
                 "<=",
@@ -422,7 +422,7 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...]) -> list
                 )
             results.append(
                 Result(
-                    f"acting forward, batch {batch}, M=300, {name} / bandwidth floor",
+                    f"acting forward, batch {batch}, M={memory_size}, {name} / bandwidth floor",
                     times["forward"] / times["read"],
                     2.0 if kind == "minatar" else None,
                     "<=",

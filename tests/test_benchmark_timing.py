@@ -35,3 +35,13 @@ def test_throughput_sections_report_ratios() -> None:
     assert update.measured > 0 and "M=300" in update.detail
     table = throughput.report([*acting, update], "header")
     assert table.count("\n| ") == 4  # the column titles and 3 result rows
+
+
+def test_conv_throughput_rows_report_ratios() -> None:
+    rows = throughput.conv_acting(th.device("cpu"), repeats=1, kinds=("minatar",), memory_size=4)
+    assert [r.name for r in rows] == [
+        "stack bytes / raw bytes of M=4 networks, MinAtar-sized CNN",
+        "acting forward, batch 1, M=4, MinAtar-sized CNN / bandwidth floor",
+        "acting forward, batch 8, M=4, MinAtar-sized CNN / bandwidth floor",
+    ]
+    assert rows[0].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
