@@ -14,7 +14,7 @@
 #   imports           every package StaQ uses, one step of each kind of environment, the CUDA device
 #   learn             StaQ on CartPole-v1, 3000 steps on the GPU: steps/s and where the stack lives
 #   tests             the CUDA tests: stack, buffer cache, StaQ, kernels, and conv stacks where they exist
-#   throughput        python -m benchmark.throughput --device cuda --only gpu acting update
+#   throughput        python -m benchmark.throughput --device cuda --only gpu acting update conv (conv stacks)
 #   throughput-learn  python -m benchmark.throughput --device cuda --only learn
 # Files under $OUT (7 of the 8 the device tool returns): summary.txt, gpu-check.log (all steps' output),
 # gpu-tests.log, throughput-gpu.{md,json}, throughput-gpu-learn.{md,json}. Commit them under
@@ -152,9 +152,9 @@ if [ "$MODE" = cpu ]; then
     step throughput-learn 120 "$PY" -m benchmark.throughput --device cpu --quick --only memory \
         --out "$OUT/throughput-gpu-learn.md"
 else
-    step throughput 105 "$PY" -m benchmark.throughput --device cuda --threads 4 --only gpu acting update \
+    step throughput 130 "$PY" -m benchmark.throughput --device cuda --threads 4 --only gpu acting update conv \
         --out "$OUT/throughput-gpu.md"
-    step throughput-learn 150 "$PY" -m benchmark.throughput --device cuda --threads 4 --only learn \
+    step throughput-learn 125 "$PY" -m benchmark.throughput --device cuda --threads 4 --only learn \
         --out "$OUT/throughput-gpu-learn.md"
 fi
 [ "$DRY" = 1 ] && exit 0

@@ -18,11 +18,12 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
-from staq_sb3.buffers import LogitsReplayBuffer, LogitsReplayBufferSamples
+from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
+from staq_sb3.envs import check_atari_available
 from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
 from staq_sb3.guards import DataGuards, check_observation
-from staq_sb3.policies import StaQPolicy
-from staq_sb3.stacked import StackedQNet
+from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
+from staq_sb3.stacked import QStack
 from staq_sb3.threads import available_cores, threads_beside_worker, worker_initializer
 from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
 
@@ -38,7 +39,8 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     target of the current policy (SPEC Sec. 5). Defaults are the paper's Classic-control column
     (App. H, Table 5; SPEC Sec. 8).
 
-    :param policy: the policy model (``"MlpPolicy"`` or :class:`~staq_sb3.policies.StaQPolicy`).
+    :param policy: the policy model: ``"MlpPolicy"``, ``"CnnPolicy"`` (images, MinAtar grids),
+        ``"MultiInputPolicy"`` (Dict observations) or a :class:`~staq_sb3.policies.StaQPolicy` subclass.
     :param env: the environment (Discrete actions); a registered id is made for you.
     :param learning_rate: Adam learning rate of the critic, or a schedule of the progress remaining.
     :param buffer_size: replay capacity (transitions).
@@ -85,11 +87,15 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     :param _init_setup_model: build the networks at construction.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": StaQPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
     policy: StaQPolicy
-    replay_buffer: LogitsReplayBuffer
-    actor: StackedQNet
-    _replay_buffer_base = LogitsReplayBuffer
+    replay_buffer: LogitsReplayBuffer | DictLogitsReplayBuffer
+    actor: QStack
+    _replay_buffer_base = LogitsCache
 
     @validated(STAQ_ARGUMENTS, staq_relations)
     def __init__(
@@ -130,6 +136,8 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        if isinstance(env, str):
+            check_atari_available(env)  # a clear message when ale-py is missing
         super().__init__(
             policy,
             env,
@@ -190,10 +198,15 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     # -- setup -------------------------------------------------------------------------------
     def _setup_model(self) -> None:
         check_discrete_action_space("StaQ", self.action_space, min_actions=2)
-        if isinstance(self.observation_space, spaces.Dict):
-            raise ValueError("StaQ's MlpPolicy needs a Box/Discrete/MultiBinary observation space, got a Dict space")
+        # SB3's choice of buffer (Dict observations: DictReplayBuffer), with the logits cache
+        buffer_class = DictLogitsReplayBuffer if isinstance(self.observation_space, spaces.Dict) else LogitsReplayBuffer
         if self.replay_buffer_class is None:
-            self.replay_buffer_class = LogitsReplayBuffer  # another is refused up front (validation.py)
+            self.replay_buffer_class = buffer_class
+        elif not issubclass(self.replay_buffer_class, buffer_class):
+            raise ValueError(
+                f"replay_buffer_class={self.replay_buffer_class} is invalid: expected a subclass of "
+                f"{buffer_class.__name__} for this observation space (it stores next-state logits)"
+            )
         self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
         super()._setup_model()
         self._create_aliases()
@@ -306,13 +319,13 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        assert isinstance(replay_buffer, LogitsReplayBuffer)
+        assert isinstance(replay_buffer, LogitsCache)
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
-        terminal = np.stack([infos[i]["terminal_observation"] for i in ended]) if ended else None
+        terminal = _stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
         if self._use_overlap(self.overlap_acting):
             # Runs while the critic trains; the next action and any read of this row wait for it
-            future = self._worker().submit(self._next_state_logits, np.array(new_obs), terminal, ended)
+            future = self._worker().submit(self._next_state_logits, _copy_observations(new_obs), terminal, ended)
             self._last_logits = future
             replay_buffer.store_next_logits(lambda: future.result()[1])
         else:
@@ -531,6 +544,18 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         model = super().load(path, env=env, **kwargs)
         model._last_logits, model._executor, model._loss_sum = None, None, None
         return model
+
+
+def _stack_observations(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
+    """``np.stack`` of observations, key by key for Dict observations."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
+    return np.stack(observations)
+
+
+def _copy_observations(obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+    """A copy of a batch of observations (a dict of arrays for Dict observations)."""
+    return {key: np.array(value) for key, value in obs.items()} if isinstance(obs, dict) else np.array(obs)
 
 
 def _check_staq_save_file(path: str | pathlib.Path) -> None:

@@ -22,7 +22,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from staq_sb3.buffers import LogitsReplayBuffer
+from staq_sb3.buffers import LogitsCache
 
 Rule = Callable[[str, Any], Any]
 """Checks one argument (its name, its value) and returns it as a plain Python value, or raises ``ValueError``."""
@@ -202,7 +202,7 @@ OFF_POLICY_ARGUMENTS: dict[str, Rule] = {
 
 STAQ_ARGUMENTS: dict[str, Rule] = {
     **OFF_POLICY_ARGUMENTS,
-    "replay_buffer_class": subclass_of(LogitsReplayBuffer),  # it stores the next states' logits
+    "replay_buffer_class": subclass_of(LogitsCache),  # it stores the next states' logits
     "memory_size": integer(1),
     "policy_update_interval": integer(1),
     "kl_weight": number(0.0),

@@ -43,3 +43,13 @@ def test_throughput_step_check_section_reports_a_ratio() -> None:
     )
     assert result.name == "finite-data check / learn() step, n_envs=2, StaQ M=1"
     assert 0 < result.measured < 1 and result.goal == 0.02
+
+
+def test_conv_throughput_rows_report_ratios() -> None:
+    rows = throughput.conv_acting(th.device("cpu"), repeats=1, kinds=("minatar",), memory_size=4)
+    assert [r.name for r in rows] == [
+        "stack bytes / raw bytes of M=4 networks, MinAtar-sized CNN",
+        "acting forward, batch 1, M=4, MinAtar-sized CNN / bandwidth floor",
+        "acting forward, batch 8, M=4, MinAtar-sized CNN / bandwidth floor",
+    ]
+    assert rows[0].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
