@@ -60,7 +60,7 @@ class LogitsCache:
     result of a forward pass running concurrently with a gradient step): the buffer waits for them
     only when that row is read.
 
-    Mixed into an SB3 buffer (first in the bases); the buffer's ``__init__`` calls :meth:`_init_logits`.
+    Mixed into an SB3 buffer (first in the bases): its ``__init__`` runs the buffer's, then makes the cache.
     """
 
     buffer_size: int
@@ -75,8 +75,31 @@ class LogitsCache:
     to_torch: Callable[..., th.Tensor]
     _normalize_obs: Callable[..., Any]
 
-    def _init_logits(self, action_space: spaces.Space) -> None:
-        self.n_actions = int(action_space.n)  # type: ignore[attr-defined]
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        """The SB3 buffer's ``__init__`` (next in the bases), then an all-zero cache."""
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError(
+                f"action_space={action_space} is invalid: {type(self).__name__} needs a Discrete action space"
+            )
+        super().__init__(  # type: ignore[call-arg]
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.n_actions = int(action_space.n)
         self._next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
         self._pending: tuple[int, LazyLogits] | None = None  # (row, logits not computed yet)
 
@@ -176,29 +199,6 @@ class LogitsReplayBuffer(LogitsCache, ReplayBuffer):
     row are those of the observation normalised with the statistics of the moment it was computed.
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-    ) -> None:
-        if not isinstance(action_space, spaces.Discrete):
-            raise ValueError(f"{type(self).__name__} needs a Discrete action space, got {action_space}")
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device=device,
-            n_envs=n_envs,
-            optimize_memory_usage=optimize_memory_usage,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        self._init_logits(action_space)
-
     def stored_next_observations(self) -> np.ndarray:
         """Next observations of every stored transition, ``(size, n_envs, *obs_shape)``."""
         n = self.size()
@@ -230,29 +230,6 @@ class DictLogitsReplayBuffer(LogitsCache, DictReplayBuffer):
 
     As SB3's, it has no ``optimize_memory_usage`` variant.
     """
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-    ) -> None:
-        if not isinstance(action_space, spaces.Discrete):
-            raise ValueError(f"{type(self).__name__} needs a Discrete action space, got {action_space}")
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device=device,
-            n_envs=n_envs,
-            optimize_memory_usage=optimize_memory_usage,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        self._init_logits(action_space)
 
     def stored_next_observations(self) -> dict[str, np.ndarray]:
         """Next observations of every stored transition, ``{key: (size, n_envs, *shape)}``."""
