@@ -615,6 +615,10 @@ def machine_description(device: th.device, threads: int) -> str:
     )
 
 
+SECTIONS = ("acting", "update", "learn", "threads", "checks", "memory", "gpu", "conv")
+"""What ``--only`` can name; every section but ``conv`` (NatureCNN stacks of ~2 GB) runs by default."""
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the issue's figures: 1)")
@@ -624,7 +628,8 @@ def main(argv: list[str] | None = None) -> None:
         "--only",
         nargs="*",
         default=None,
-        help="sections: acting update learn threads checks memory gpu conv (conv only if named)",
+        choices=SECTIONS,
+        help=f"sections (default: all but conv): {' '.join(SECTIONS)}",
     )
     parser.add_argument("--out", default=None, help="also write the markdown table (and a .json beside it) here")
     args = parser.parse_args(argv)
@@ -634,7 +639,7 @@ def main(argv: list[str] | None = None) -> None:
     warnings.filterwarnings("ignore", message=".*DiscreteHopper-v4 is out of date", category=DeprecationWarning)
     device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
-    sections = set(args.only or ["acting", "update", "learn", "threads", "checks", "memory", "gpu"])
+    sections = set(args.only or [name for name in SECTIONS if name != "conv"])
     results: list[Result] = []
     header = f"StaQ throughput targets on {machine_description(device, args.threads)}"
     print(header, flush=True)

@@ -1,5 +1,6 @@
 """The GPU check (benchmark/gpu_check.sh) and its wheels (benchmark/gpu_wheels.py), tested without a GPU."""
 
+import ast
 import os
 import re
 import subprocess
@@ -48,8 +49,8 @@ def test_dry_run_lists_every_step_with_existing_tests_and_known_sections_inside_
         test_files
     )
     assert all((ROOT / f).is_file() for f in test_files)
-    # benchmark.throughput ignores an unknown --only section silently: each named must be one it runs
-    known = re.search(r'help="sections: ([a-z ]+)"', (ROOT / "benchmark" / "throughput.py").read_text())[1].split()
+    # each --only section named must be one that benchmark.throughput runs (it refuses others)
+    known = _throughput_sections()
     for name in ("throughput", "throughput-learn"):
         only = commands[name].split("--only ")[1].split(" --")[0].split()
         assert only and set(only) <= set(known), (name, only, known)
@@ -128,3 +129,20 @@ def test_audit_fails_on_an_unmet_requirement_of_a_carried_package(tmp_path):
     proc = audit(site)
     assert proc.returncode == 1
     assert "PROBLEM: carriedpkg 1.0 requires no-such-package-xyz" in proc.stdout
+
+
+def _throughput_sections() -> tuple[str, ...]:
+    tree = ast.parse((ROOT / "benchmark" / "throughput.py").read_text())
+    targets = [(n.targets[0], n.value) for n in tree.body if isinstance(n, ast.Assign)]
+    (value,) = [v for t, v in targets if isinstance(t, ast.Name) and t.id == "SECTIONS"]
+    return ast.literal_eval(value)
+
+
+def test_throughput_refuses_an_unknown_section():
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmark.throughput", "--only", "acting", "gpus"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and "invalid choice: 'gpus'" in proc.stderr, proc.stderr
