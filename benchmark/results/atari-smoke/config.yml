@@ -1,0 +1,51 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 32
+  - - behavior
+    - epsilon_softmax
+  - - buffer_size
+    - 10000
+  - - ent_decay_steps
+    - 1000000
+  - - ent_weight_final
+    - 0.4
+  - - ent_weight_initial
+    - 2.0
+  - - env_wrapper
+    - - stable_baselines3.common.atari_wrappers.AtariWrapper
+  - - epsilon
+    - 0.05
+  - - frame_stack
+    - 4
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - kl_weight
+    - 20.0
+  - - learning_rate
+    - 0.0001
+  - - learning_starts
+    - 1000
+  - - memory_size
+    - 10
+  - - n_timesteps
+    - 10000000.0
+  - - optimize_memory_usage
+    - false
+  - - policy
+    - CnnPolicy
+  - - policy_update_interval
+    - 3000
+  - - reward_scale
+    - 200.0
+  - - target_agg
+    - mean
+  - - target_estimate
+    - sample
+  - - target_update_interval
+    - 1000
+  - - train_freq
+    - 4
+  - - weight_correction
+    - true
