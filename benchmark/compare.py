@@ -14,6 +14,11 @@ at a time. For every (env, algorithm) this writes into ``DIR``:
 
 Training logs are read from each job's ``train_log.csv`` (archives) or ``stdout.log`` (run directories);
 a job without either contributes to the returns only. Means and stds are over seeds (``numpy.std``).
+
+``--up-to STEPS`` compares variants run with different budgets on their first ``STEPS`` environment
+steps (evaluations and policy updates after it are dropped). That is the same as running them all for
+``STEPS`` only when nothing in the training depends on the total budget: a constant learning rate and
+schedules counted in absolute steps, as StaQ's entropy schedule, but not RL-Zoo's ``lin_`` schedules.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import pandas as pd
 from benchmark.archive import TRAIN_LOG, parse_sb3_stdout
 from benchmark.report import RunRecord, group_runs, load_run, oscillation, stack_curves
 
-__all__ = ["compare_table", "main", "parse_variant", "train_log"]
+__all__ = ["compare_table", "main", "parse_variant", "train_log", "truncate"]
 
 LOG_KEYS = ("train/kl", "train/policy_entropy")
 
@@ -57,12 +62,14 @@ def train_log(job_dir: Path) -> pd.DataFrame:
     return frame.apply(pd.to_numeric, errors="coerce")
 
 
-def _policy_updates(job_dir: Path) -> pd.DataFrame:
+def _policy_updates(job_dir: Path, up_to: int | None = None) -> pd.DataFrame:
     """The dumps that follow a policy update (they carry ``train/kl``), with the step and the logged keys."""
     log = train_log(job_dir)
     if log.empty or "train/kl" not in log:
         return pd.DataFrame(columns=["time/total_timesteps", *LOG_KEYS])
     updates = log.dropna(subset=["train/kl"])
+    if up_to is not None:
+        updates = updates[updates["time/total_timesteps"] <= up_to]
     if "train/policy_updates" in updates:  # one row per update (a dump repeats the last recorded value)
         updates = updates.drop_duplicates(subset=["train/policy_updates"])
     return updates[["time/total_timesteps", *[k for k in LOG_KEYS if k in updates]]]
@@ -79,10 +86,29 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return (float(array.mean()), float(array.std())) if len(array) else (math.nan, math.nan)
 
 
+def truncate(variants: dict[str, dict[tuple[str, str], list[RunRecord]]], up_to: int) -> None:
+    """Drop, in place, every evaluation after ``up_to`` environment steps.
+
+    :raises ValueError: a run has no evaluation at or before ``up_to``
+    """
+    for groups in variants.values():
+        for runs in groups.values():
+            for run in runs:
+                keep = run.timesteps <= up_to
+                if not keep.any():
+                    raise ValueError(f"up_to={up_to} is invalid: {run.path} has no evaluation at or before it")
+                run.timesteps, run.returns = run.timesteps[keep], run.returns[keep]
+
+
 def compare_table(
-    variants: dict[str, dict[tuple[str, str], list[RunRecord]]], threshold: float | None = None
+    variants: dict[str, dict[tuple[str, str], list[RunRecord]]],
+    threshold: float | None = None,
+    up_to: int | None = None,
 ) -> pd.DataFrame:
-    """One row per (env, algorithm, variant); see the module docstring for the columns."""
+    """One row per (env, algorithm, variant); see the module docstring for the columns.
+
+    :param up_to: read only the policy updates logged at or before this step (see :func:`truncate`)
+    """
     rows = []
     keys = [key for groups in variants.values() for key in groups]
     for env, label in dict.fromkeys(keys):
@@ -94,7 +120,7 @@ def compare_table(
             overrides = dict(runs[0].job.hyperparams)
             reference = overrides if reference is None else reference
             _, returns = stack_curves(runs)
-            updates = [_policy_updates(r.path) for r in runs]
+            updates = [_policy_updates(r.path, up_to) for r in runs]
             late = [u.iloc[len(u) // 2 :] for u in updates]
             row: dict[str, object] = {
                 "env": env,
@@ -152,7 +178,9 @@ def _markdown(table: pd.DataFrame, threshold: float | None) -> str:
     return "\n".join(lines)
 
 
-def _plot(variants: dict[str, dict[tuple[str, str], list[RunRecord]]], env: str, label: str, path: Path) -> None:
+def _plot(
+    variants: dict[str, dict[tuple[str, str], list[RunRecord]]], env: str, label: str, path: Path, up_to: int | None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,7 +198,7 @@ def _plot(variants: dict[str, dict[tuple[str, str], list[RunRecord]]], env: str,
         ax_ret.plot(timesteps, mean, color=color, label=f"{name} ({len(runs)})")
         ax_ret.fill_between(timesteps, mean - std, mean + std, color=color, alpha=0.15)
         for j, run in enumerate(runs):
-            updates = _policy_updates(run.path)
+            updates = _policy_updates(run.path, up_to)
             if updates.empty:
                 continue
             style = "-" if j == 0 else "--"
@@ -202,6 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("variants", nargs="+", metavar="NAME=RUN_DIR", help="the first is the reference")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--threshold", type=float, help="report the first evaluation reaching this return")
+    parser.add_argument("--up-to", type=int, help="compare the first UP_TO environment steps only")
     args = parser.parse_args(argv)
     variants: dict[str, dict[tuple[str, str], list[RunRecord]]] = {}
     try:
@@ -213,10 +242,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             variants[name], notes = group_runs(records)
             for note in notes:
                 print(f"benchmark.compare: {name}: {note}", file=sys.stderr)
+        if args.up_to is not None:
+            truncate(variants, args.up_to)
     except (ValueError, FileNotFoundError) as exc:
         print(f"benchmark.compare: error: {exc}", file=sys.stderr)
         return 2
-    table = compare_table(variants, args.threshold)
+    table = compare_table(variants, args.threshold, args.up_to)
     if table.empty:
         print("benchmark.compare: error: no complete job in any variant", file=sys.stderr)
         return 2
@@ -224,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     table.to_csv(args.out / "compare.csv", index=False)
     (args.out / "compare.md").write_text(_markdown(table, args.threshold))
     for env, label in dict.fromkeys(zip(table["env"], table["algo"], strict=True)):
-        _plot(variants, env, label, args.out / f"{env.replace('/', '-')}_{label}.png")
+        _plot(variants, env, label, args.out / f"{env.replace('/', '-')}_{label}.png", args.up_to)
     print(f"benchmark.compare: {len(table)} rows -> {args.out / 'compare.md'}")
     return 0
 

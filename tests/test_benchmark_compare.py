@@ -96,3 +96,14 @@ def test_a_malformed_variant_is_refused_with_its_value(tmp_path: Path) -> None:
         compare.parse_variant("paper")
     assert compare.main(["paper", "--out", str(tmp_path / "x")]) == 2
     assert compare.main([f"a={tmp_path}", "--out", str(tmp_path / "x")]) == 2  # no jobs/ folder
+
+
+def test_up_to_compares_the_first_steps_of_runs_with_different_budgets(variants: list[str], tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    assert compare.main([*variants, "--out", str(out), "--up-to", "200"]) == 0
+    table = pd.read_csv(out / "compare.csv")
+    paper = table[table["variant"] == "paper"].iloc[0]
+    # evaluations at 100 and 200 only: finals 200, 200; per-seed means 105, 105
+    assert (paper["steps"], paper["final_mean"], paper["auc_mean"]) == (200, 200.0, 105.0)
+    assert paper["policy_updates"] == "2 2"  # updates logged at 100 and 200 (not the repeated dump at 410)
+    assert compare.main([*variants, "--out", str(out), "--up-to", "50"]) == 2  # no evaluation before 50
