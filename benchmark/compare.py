@@ -7,8 +7,9 @@ at a time. For every (env, algorithm) this writes into ``DIR``:
 - ``compare.md`` / ``compare.csv``: per variant, the overrides that differ from the first variant, the
   final return, the mean return over all evaluations (area under the curve: what a plateau costs), the
   first evaluation at which each seed reached ``--threshold``, the oscillation (mean absolute change
-  between consecutive evaluations), and, from the training logs, the number of policy updates and the
-  mean ``train/kl`` and ``train/policy_entropy`` over the last half of them;
+  between consecutive evaluations), and, from the training logs, the number of policy updates logged and
+  the mean ``train/kl`` and ``train/policy_entropy`` over the last half of them (SB3 dumps its logs every
+  few episodes: when two updates fall between two dumps, only the second is logged);
 - ``<env>_<algo>.png``: learning curves (mean and ±1 std over seeds) of every variant, and below them
   the logged ``train/kl`` and ``train/policy_entropy`` of every seed against environment steps.
 
@@ -152,7 +153,7 @@ def _first_reaching(record: RunRecord, threshold: float) -> str:
 
 def _markdown(table: pd.DataFrame, threshold: float | None) -> str:
     header = ["variant", "change vs reference", "seeds", "final return", "mean over evaluations", "oscillation"]
-    header += ["policy updates", "KL/update (late)", "entropy (late)"]
+    header += ["policy updates logged", "KL/update (late)", "entropy (late)"]
     if threshold is not None:
         header.append(f"first evaluation >= {threshold:g}")
     lines = []
