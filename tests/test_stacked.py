@@ -127,7 +127,7 @@ def test_stack_memory_is_its_raw_weight_bytes():
 
 
 def test_state_dict_of_another_layout_fails_to_load():
-    """A file without the layout version (session-1 nn.Linear layout) or with another one is refused."""
+    """A file without the layout version (the first, nn.Linear layout) or with another one is refused."""
     stack = StackedQNet(N_IN, N_ACT, ARCH, capacity=2)
     state = stack.state_dict()
     old = {k: v for k, v in state.items() if k != "layout_version"}
