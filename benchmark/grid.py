@@ -40,9 +40,11 @@ __all__ = [
     "PROJECT_ROOT",
     "Job",
     "build_command",
+    "conf_name",
     "env_slug",
     "env_unavailable_reason",
     "expand_grid",
+    "job_conf_file",
     "parse_algo_label",
     "parse_overrides",
     "resolve_conf_file",
@@ -59,6 +61,7 @@ FALLBACK_ENTRY_POINT = "rl_zoo3.train"
 """Plain RL-Zoo training script (no staq/mdqn), used when :data:`DEFAULT_ENTRY_POINT` is missing."""
 
 _ABLATION_M = re.compile(r"^(?P<algo>[a-z0-9_]+)-M(?P<m>\d+)$")
+_CNN_SUFFIX = "-cnn"
 _LABEL = re.compile(r"^[A-Za-z0-9_.+-]+$")
 
 
@@ -70,7 +73,9 @@ def env_slug(env_id: str) -> str:
 def parse_algo_label(label: str) -> tuple[str, dict[str, str]]:
     """Split an algorithm label into the zoo algorithm and the overrides the label implies.
 
-    ``"ppo"`` -> ``("ppo", {})``; a memory-ablation label ``"staq-M50"`` -> ``("staq", {"memory_size": "50"})``.
+    ``"ppo"`` -> ``("ppo", {})``; a memory-ablation label ``"staq-M50"`` -> ``("staq", {"memory_size": "50"})``;
+    a conv-network label ``"dqn-cnn"`` -> ``("dqn", {})`` (its configuration file is another one: see
+    :func:`conf_name`).
 
     :param label: algorithm label (letters, digits, ``_ . + -``)
     :return: ``(algo, overrides)``, override values being Python expressions as ``--hyperparams`` takes them
@@ -78,10 +83,21 @@ def parse_algo_label(label: str) -> tuple[str, dict[str, str]]:
     """
     if not _LABEL.match(label):
         raise ValueError(f"algorithm label {label!r}: only letters, digits and '_.+-' are allowed")
+    label = label.removesuffix(_CNN_SUFFIX)
     match = _ABLATION_M.match(label)
     if match:
         return match["algo"], {"memory_size": match["m"]}
     return label, {}
+
+
+def conf_name(label: str) -> str:
+    """Stem of the configuration file a label runs with: ``hyperparams/<stem>.yml``.
+
+    The zoo algorithm's own file (``"staq-M50"`` -> ``"staq"``), except for a ``-cnn`` label, which takes the
+    algorithm's CnnPolicy file (``"dqn-cnn"`` -> ``"dqn_cnn"``: ``hyperparams/dqn_cnn.yml``).
+    """
+    algo, _ = parse_algo_label(label)
+    return f"{algo}_cnn" if label.endswith(_CNN_SUFFIX) else algo
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, str]:
@@ -281,6 +297,22 @@ def resolve_conf_file(algo: str, project_root: Path = PROJECT_ROOT) -> Path | No
         if installed.is_file():
             return installed
     return None
+
+
+def job_conf_file(job: Job, project_root: Path = PROJECT_ROOT) -> Path | None:
+    """The ``--conf-file`` of ``job``: :func:`resolve_conf_file` of its label's :func:`conf_name`.
+
+    :raises FileNotFoundError: a ``-cnn`` label whose file does not exist (falling back to RL-Zoo's default
+        file would silently train the MLP configuration)
+    """
+    name = conf_name(job.label)
+    conf = resolve_conf_file(name, project_root)
+    if conf is None and name != job.algo:
+        raise FileNotFoundError(
+            f"algorithm label {job.label!r} needs hyperparams/{name}.yml, which does not exist "
+            f"(labels ending in {_CNN_SUFFIX!r} take the algorithm's CnnPolicy configuration file)"
+        )
+    return conf
 
 
 def build_command(

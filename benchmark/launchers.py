@@ -49,7 +49,7 @@ from pathlib import Path
 from queue import Empty, Queue
 from typing import Any, Literal, Protocol
 
-from benchmark.grid import PROJECT_ROOT, Job, build_command, resolve_conf_file
+from benchmark.grid import PROJECT_ROOT, Job, build_command, job_conf_file
 
 __all__ = [
     "DONE",
@@ -428,7 +428,7 @@ def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel:
     """Body of :func:`execute_job` in the fresh, locked ``directory``."""
     done_path = directory / DONE
     python = ctx.python or sys.executable
-    conf_file = resolve_conf_file(job.algo, Path(ctx.project_root))
+    conf_file = job_conf_file(job, Path(ctx.project_root))
     command = build_command(job, directory / "zoo", python, ctx.entry_point, conf_file, ctx.num_threads)
     record: dict[str, Any] = {
         "job": job.identity(),

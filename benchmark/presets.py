@@ -1,9 +1,9 @@
-"""Named benchmark grids: ``smoke``, ``cpu``, ``paper`` and ``ablation-m``.
+"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``paper`` and ``ablation-m``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
 :func:`benchmark.grid.expand_grid`). The ``paper`` and ``ablation-m`` presets add none: they are the
-paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke`` and ``cpu`` shrink the budgets
+paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke``, ``cpu`` and ``minatar-cnn`` shrink the budgets
 that are counted in environment steps (learning starts, policy update interval, entropy decay,
 exploration decay, rollout length) so that short runs still learn something.
 """
@@ -102,6 +102,19 @@ CPU_OVERRIDES: dict[str, dict[str, str]] = {
     "trpo": {"n_steps": "1024"},
 }
 
+# --- minatar-cnn: CnnPolicy vs MlpPolicy, StaQ and DQN, MinAtar Breakout and Freeway, 2 seeds, 60K steps ---------
+MINATAR_CNN_ALGOS: tuple[str, ...] = ("staq", "staq-cnn", "dqn", "dqn-cnn")
+"""MlpPolicy (``hyperparams/<algo>.yml``: the paper's 256 x 2 / 128 x 2 MLPs on the flattened grid) and
+CnnPolicy (``-cnn``: ``hyperparams/<algo>_cnn.yml``, MinAtarCNN) of StaQ and DQN."""
+
+MINATAR_CNN_OVERRIDES: dict[str, dict[str, str]] = {
+    # StaQ: as the cpu preset (60 policy updates in 60K steps, M=100, entropy annealed over 50K steps)
+    "staq": dict(CPU_OVERRIDES["staq"]),
+    # DQN: learn from step 1000 (paper: 20K), epsilon decayed over 6K steps (paper: 20K), a target sync every
+    # 1000 steps (paper: 8000, i.e. 7 syncs in 60K steps)
+    "dqn": {"learning_starts": "1000", "exploration_fraction": "0.1", "target_update_interval": "1000"},
+}
+
 PRESETS: dict[str, Preset] = {
     preset.name: preset
     for preset in (
@@ -126,6 +139,17 @@ PRESETS: dict[str, Preset] = {
             eval_freq=5_000,
             eval_episodes=10,
             overrides=CPU_OVERRIDES,
+        ),
+        Preset(
+            name="minatar-cnn",
+            description="CnnPolicy vs MlpPolicy, StaQ and DQN: MinAtar Breakout and Freeway, 2 seeds, 60K steps",
+            algos=MINATAR_CNN_ALGOS,
+            envs=("MinAtar/Breakout-v1", "MinAtar/Freeway-v1"),
+            seeds=(0, 1),
+            steps=60_000,
+            eval_freq=10_000,
+            eval_episodes=5,
+            overrides=MINATAR_CNN_OVERRIDES,
         ),
         Preset(
             name="paper",

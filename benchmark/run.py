@@ -40,7 +40,7 @@ from benchmark.grid import (
     env_unavailable_reason,
     expand_grid,
     parse_overrides,
-    resolve_conf_file,
+    job_conf_file,
     resolve_entry_point,
 )
 from benchmark.launchers import (
@@ -386,7 +386,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         jobs = plan_jobs(args)
-    except ValueError as exc:
+        for job in jobs:
+            job_conf_file(job)  # a label whose configuration file is missing fails here, not in a job
+    except (ValueError, FileNotFoundError) as exc:
         print(f"benchmark.run: error: {exc}", file=sys.stderr)
         return 2
     entry_point = resolve_entry_point(args.entry_point)
@@ -400,7 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for job in jobs:
             state = "complete" if is_complete(out, job) else "to run"
             zoo_dir = job_dir(out, job) / "zoo"
-            conf = resolve_conf_file(job.algo)
+            conf = job_conf_file(job)
             command = build_command(job, zoo_dir, sys.executable, entry_point, conf, ctx.num_threads)
             print(f"# {job.name} ({state})\n{' '.join(command)}")
         return 0

@@ -315,8 +315,21 @@ def _patch_hyperparams_opt(module: Any, strict: bool) -> None:
 _WRAPPED_MARK = "__staq_sb3_default_config__"
 
 
+ZOO_EVAL_NAMES: dict[str, str] = {"MinAtarCNN": "staq_sb3.torch_layers:MinAtarCNN"}
+"""Names that our yml files' ``policy_kwargs`` strings may use (``hyperparams/dqn_cnn.yml``): RL-Zoo
+``eval``-s those strings in ``rl_zoo3.exp_manager``'s namespace, which knows only ``nn`` and its imports."""
+
+
 def _patch_exp_manager(module: Any, strict: bool) -> None:
-    """Default ``config`` of our algorithms: our yml, not ``rl_zoo3/hyperparams/<algo>.yml``."""
+    """Default ``config`` of our algorithms: our yml, not ``rl_zoo3/hyperparams/<algo>.yml``; the names of
+    :data:`ZOO_EVAL_NAMES` in the namespace where RL-Zoo evaluates ``policy_kwargs``."""
+    for name, target in ZOO_EVAL_NAMES.items():
+        existing = getattr(module, name, None)
+        obj = _import_object(target)
+        if existing is not None and existing is not obj:
+            _fail(strict, f"staq_sb3: rl_zoo3.exp_manager already has a {name}", ValueError(f"{existing!r}"))
+            continue
+        setattr(module, name, obj)
     manager = module.ExperimentManager
     original = manager.__init__
     if getattr(original, _WRAPPED_MARK, False):

@@ -23,7 +23,7 @@ import pytest
 
 from benchmark import report
 from benchmark import run as bench_run
-from benchmark.grid import Job, build_command, expand_grid, parse_algo_label
+from benchmark.grid import Job, build_command, conf_name, expand_grid, job_conf_file, parse_algo_label
 from benchmark.launchers import (
     DONE,
     FAILED,
@@ -172,6 +172,37 @@ def test_presets_match_the_papers_protocol_and_the_required_grids() -> None:
     assert len(cpu.seeds) == 3 and 100_000 <= cpu.steps <= 200_000 and "LunarLander-v3" in cpu.envs
     with pytest.raises(ValueError, match="known presets"):
         get_preset("nope")
+
+
+def test_cnn_labels_run_the_algorithms_cnn_configuration_file(tmp_path: Path) -> None:
+    assert parse_algo_label("dqn-cnn") == ("dqn", {}) and conf_name("dqn-cnn") == "dqn_cnn"
+    assert parse_algo_label("staq-M50-cnn") == ("staq", {"memory_size": "50"})
+    assert conf_name("staq-M50") == "staq" and conf_name("ppo") == "ppo"
+    (cnn, mlp) = expand_grid(["staq-cnn", "staq"], ["MinAtar/Breakout-v1"], [0], 1000, 100, 5, {"staq": {"x": "1"}})
+    assert cnn.algo == "staq" and dict(cnn.hyperparams) == dict(mlp.hyperparams) == {"x": "1"}
+    assert cnn.relpath != mlp.relpath
+    assert job_conf_file(cnn) == ROOT / "hyperparams" / "staq_cnn.yml"
+    assert job_conf_file(mlp) == ROOT / "hyperparams" / "staq.yml"
+    command = build_command(cnn, tmp_path, "python", conf_file=job_conf_file(cnn))
+    assert command[command.index("--conf-file") + 1].endswith("staq_cnn.yml")
+    ppo_cnn = Job.make("ppo-cnn", "MinAtar/Breakout-v1", 0, 1000, 100, 5)
+    with pytest.raises(FileNotFoundError, match="ppo_cnn.yml"):
+        job_conf_file(ppo_cnn)
+    # the runner refuses such a grid before it starts any job
+    args = ["--algos", "ppo-cnn", "--envs", "CartPole-v1", "--steps", "100", "--out", str(tmp_path / "run")]
+    assert bench_run.main(args) == 2 and not (tmp_path / "run" / "jobs").exists()
+
+
+def test_minatar_cnn_preset_compares_cnn_and_mlp_policies_of_staq_and_dqn() -> None:
+    preset = get_preset("minatar-cnn")
+    jobs = preset.jobs()
+    assert {j.label for j in jobs} == {"staq", "staq-cnn", "dqn", "dqn-cnn"} and len(preset.seeds) == 2
+    assert set(preset.envs) == {"MinAtar/Breakout-v1", "MinAtar/Freeway-v1"}
+    for job in jobs:
+        conf = job_conf_file(job)
+        assert conf is not None and conf.name == f"{conf_name(job.label)}.yml"
+        if job.algo == "staq":  # the stack fills at most M slots; policy updates happen within the budget
+            assert int(dict(job.hyperparams)["policy_update_interval"]) * 10 <= job.steps
 
 
 def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> None:

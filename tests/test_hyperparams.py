@@ -283,3 +283,27 @@ def test_staq_cnn_entry_constructs_a_minatar_cnn() -> None:
     kwargs = {**_algo_kwargs(entry), "buffer_size": 1000, "memory_size": 3}
     model = StaQ(entry["policy"], get_wrapper_class(entry)(gym.make(MINATAR_ENVS[1])), device="cpu", **kwargs)
     assert isinstance(model.q_net.features_extractor, MinAtarCNN)
+
+
+def test_dqn_cnn_file_is_dqn_minatar_column_with_the_minatar_cnn() -> None:
+    import rl_zoo3.exp_manager
+    from stable_baselines3 import DQN
+
+    from staq_sb3 import MinAtarCNN
+
+    with open(HYPERPARAMS_DIR / "dqn_cnn.yml") as file:
+        cnn = yaml.safe_load(file)
+    mlp = _load("dqn")
+    assert set(cnn) == set(MINATAR_ENVS)
+    for env_id, entry in cnn.items():
+        assert entry["policy"] == "CnnPolicy"
+        assert {k: v for k, v in entry.items() if k not in ("policy", "policy_kwargs")} == {
+            k: v for k, v in mlp[env_id].items() if k not in ("policy", "policy_kwargs")
+        }
+    entry = cnn[MINATAR_ENVS[1]]
+    # RL-Zoo evaluates policy_kwargs in rl_zoo3.exp_manager's namespace (where staq_sb3's hook adds MinAtarCNN)
+    policy_kwargs = eval(entry["policy_kwargs"], vars(rl_zoo3.exp_manager))
+    assert policy_kwargs == {"features_extractor_class": MinAtarCNN, "net_arch": []}
+    kwargs = {**_algo_kwargs({k: v for k, v in entry.items() if k != "policy_kwargs"}), "buffer_size": 1000}
+    model = DQN(entry["policy"], gym.make(MINATAR_ENVS[1]), policy_kwargs=policy_kwargs, device="cpu", **kwargs)
+    assert isinstance(model.q_net.features_extractor, MinAtarCNN)

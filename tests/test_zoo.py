@@ -540,3 +540,30 @@ def test_python_m_staq_sb3_zoo_train_works_without_the_startup_hook(
         env,
     )
     assert (tmp_path / "logs" / "staq" / "CartPole-v1_1" / "CartPole-v1.zip").is_file()
+
+
+def test_dqn_cnn_yml_trains_sb3_dqn_with_the_minatar_cnn_through_rl_zoo3_train(tmp_path: Path) -> None:
+    """``hyperparams/dqn_cnn.yml`` names ``MinAtarCNN`` in ``policy_kwargs``; RL-Zoo evaluates that string in
+    its own namespace, where the startup hook put the name (``staq_sb3.zoo.ZOO_EVAL_NAMES``)."""
+    args = ["--algo", "dqn", "--env", "MinAtar/Breakout-v1", "-n", "300", "--eval-freq", "-1", "-f", "logs"]
+    args += ["--conf-file", str(REPO / "hyperparams" / "dqn_cnn.yml")]
+    args += ["--hyperparams", "learning_starts:100", "buffer_size:1000", "train_freq:4"]
+    run(module_command("rl_zoo3.train", *args), tmp_path)
+    code = (
+        "from stable_baselines3 import DQN\n"
+        "from staq_sb3.torch_layers import MinAtarCNN\n"
+        "model = DQN.load('logs/dqn/MinAtar-Breakout-v1_1/MinAtar-Breakout-v1.zip', device='cpu')\n"
+        "assert isinstance(model.q_net.features_extractor, MinAtarCNN), type(model.q_net.features_extractor)\n"
+        "assert len(model.q_net.q_net) == 1  # net_arch=[]: the head is one linear layer\n"
+    )
+    python_code(code, tmp_path)
+
+
+def test_register_refuses_to_shadow_another_object_in_rl_zoo_namespace(monkeypatch: pytest.MonkeyPatch) -> None:
+    import rl_zoo3.exp_manager
+
+    from staq_sb3 import zoo
+
+    monkeypatch.setattr(rl_zoo3.exp_manager, "MinAtarCNN", object(), raising=False)
+    with pytest.raises(RuntimeError, match="already has a MinAtarCNN"):
+        zoo.patch_module("rl_zoo3.exp_manager", rl_zoo3.exp_manager)
