@@ -39,8 +39,8 @@ from benchmark.grid import (
     build_command,
     env_unavailable_reason,
     expand_grid,
-    parse_overrides,
     job_conf_file,
+    parse_overrides,
     resolve_entry_point,
 )
 from benchmark.launchers import (
