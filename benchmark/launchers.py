@@ -228,6 +228,31 @@ def find_evaluations(directory: Path) -> Path | None:
     return found[-1] if found else None
 
 
+SOURCE_PATHS = ("staq_sb3", "hyperparams", "benchmark", "setup.cfg")
+"""What a job's result depends on in the source tree (``git status`` of these decides ``dirty``)."""
+
+
+def source_version(root: Path = PROJECT_ROOT) -> dict[str, Any]:
+    """The code a job runs: ``{"commit": <HEAD of the git tree at root> | None, "dirty": bool | None}``.
+
+    ``dirty``: :data:`SOURCE_PATHS` differ from the commit (uncommitted or untracked changes). ``None``
+    values when ``root`` is not a git checkout or git is missing (an installed copy).
+    """
+
+    def git(*args: str) -> str | None:
+        try:
+            proc = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return proc.stdout if proc.returncode == 0 else None
+
+    head = git("rev-parse", "HEAD")
+    if head is None:
+        return {"commit": None, "dirty": None}
+    status = git("status", "--porcelain", "--", *SOURCE_PATHS)
+    return {"commit": head.strip(), "dirty": None if status is None else bool(status.strip())}
+
+
 def _utc_now() -> str:
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
@@ -402,7 +427,7 @@ def execute_job(
     command (killed with its launcher, see the module docstring) with stdout and
     stderr in ``stdout.log`` / ``stderr.log`` (cwd: the job directory, so stray files stay there), then
     writes ``DONE.json`` (exit 0 and an ``evaluations.npz`` exists) or ``FAILED.json``. Both markers repeat
-    ``job.json`` (identity, command, config file and its SHA-256, host, start time) and add the return code,
+    ``job.json`` (identity, command, config file and its SHA-256, host, source commit, start time) and add the return code,
     wall time and end time; ``FAILED.json`` adds the reason and the stderr tail.
 
     :param job: the job
@@ -437,6 +462,7 @@ def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel:
         "conf_file": str(conf_file) if conf_file else None,
         "conf_sha256": hashlib.sha256(conf_file.read_bytes()).hexdigest() if conf_file else None,
         "host": socket.gethostname(),
+        "source": source_version(Path(ctx.project_root)),
         "started_at": _utc_now(),
     }
     _write_json_atomic(directory / JOB_JSON, record)

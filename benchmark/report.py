@@ -15,6 +15,7 @@ an evaluation is the mean over its episodes) and writes, into ``REPORT_DIR`` (de
   within-run oscillation, mean absolute change of the return between consecutive evaluations;
 - ``ablation_memory.csv`` and ``ablation_memory/<env>.png`` when the run holds memory-ablation jobs (labels
   ``staq-M<m>``, e.g. ``staq-M50``): final return vs M, and learning curves per M;
+- ``code.md``: the commit of the code that made each job (recorded by the runner);
 - ``report.md``: all tables with links to the plots.
 
 Standard deviations are over seeds, population form (``numpy.std``, ``ddof=0``).
@@ -55,6 +56,7 @@ __all__ = [
     "ReportDirError",
     "RunRecord",
     "ablation_table",
+    "describe_source",
     "final_table",
     "load_run",
     "main",
@@ -114,6 +116,8 @@ class RunRecord:
     :param returns: ``(n_evals,)`` mean return over the evaluation episodes
     :param path: the job directory
     :param complete: whether the job has its ``DONE.json``
+    :param source: the code that made it: a commit (``+ uncommitted changes`` if the tree was dirty), or
+        ``"not recorded"`` (jobs made before the runner recorded it)
     """
 
     job: Job
@@ -121,6 +125,7 @@ class RunRecord:
     returns: np.ndarray
     path: Path
     complete: bool = True
+    source: str = "not recorded"
 
     @property
     def final(self) -> float:
@@ -171,11 +176,14 @@ def load_run(run_dir: Path, include_incomplete: bool = False) -> tuple[list[RunR
             if not include_incomplete:
                 continue
         evaluations: Path | None = None
+        source = describe_source(job_json)
         if complete:
             try:
-                recorded = json.loads((directory / DONE).read_text()).get("evaluations")
+                done = json.loads((directory / DONE).read_text())
+                recorded = done.get("evaluations")
                 evaluations = directory / recorded if recorded else None
-            except ValueError:
+                source = describe_source(directory / DONE)
+            except (ValueError, AttributeError):
                 evaluations = None
         if evaluations is None or not evaluations.is_file():
             evaluations = find_evaluations(directory)
@@ -187,7 +195,7 @@ def load_run(run_dir: Path, include_incomplete: bool = False) -> tuple[list[RunR
         except (OSError, ValueError) as exc:
             notes.append(f"{directory}: {exc}")
             continue
-        records.append(RunRecord(job, timesteps, returns, directory, complete))
+        records.append(RunRecord(job, timesteps, returns, directory, complete, source))
     if incomplete and not include_incomplete:
         notes.append(f"{incomplete} incomplete job(s) (no {DONE}) ignored; --include-incomplete reads them")
     records.sort(key=lambda r: (r.job.env, _label_order(r.job.label), r.job.seed))
@@ -551,6 +559,7 @@ def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.Dat
 REPORT_ENTRIES = frozenset(
     {
         "report.md",
+        "code.md",
         "results.md",
         "results.csv",
         "oscillation.md",
@@ -654,6 +663,39 @@ def _install(staging: Path, out: Path) -> None:
         shutil.rmtree(previous)
 
 
+def describe_source(marker: Path) -> str:
+    """The ``source`` of a ``job.json`` / ``DONE.json`` (:func:`benchmark.launchers.source_version`) in words:
+    ``"<commit[:12]>"``, ``"<commit[:12]> + uncommitted changes"`` or ``"not recorded"``."""
+    try:
+        source = json.loads(Path(marker).read_text()).get("source") or {}
+    except (OSError, ValueError, AttributeError):
+        return "not recorded"
+    commit = source.get("commit") if isinstance(source, dict) else None
+    if not isinstance(commit, str) or not commit:
+        return "not recorded"
+    return commit[:12] + (" + uncommitted changes" if source.get("dirty") else "")
+
+
+def source_markdown(records: Sequence[RunRecord]) -> str:
+    """Which code made the jobs: one line per commit, with its jobs' (env, algorithm) pairs."""
+    by_source: dict[str, list[RunRecord]] = defaultdict(list)
+    for record in records:
+        by_source[record.source].append(record)
+    lines = [
+        "# Code",
+        "",
+        "The commit of the source tree each job ran (recorded by `benchmark.run` in `job.json`).",
+        "",
+    ]
+    for source, runs in sorted(by_source.items(), key=lambda item: (item[0] == "not recorded", item[0])):
+        what = ", ".join(f"{env} {label}" for env, label in sorted({(r.job.env, r.job.label) for r in runs}))
+        if source == "not recorded":
+            lines.append(f"- not recorded: {len(runs)} job(s), made before the runner recorded its commit: {what}")
+        else:
+            lines.append(f"- `{source}`: {len(runs)} job(s): {what}")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(
     run_dir: Path,
     out: Path | None = None,
@@ -739,7 +781,11 @@ def _write_report_into(
             written["ablation_csv"] = out / "ablation_memory.csv"
             written["ablation"] = write_ablation(groups, ablation, out)
 
-    index = [f"# Benchmark report: {run_dir}\n", (out / "results.md").read_text(), "\n## Learning curves\n"]
+    (out / "code.md").write_text(source_markdown(records))
+    written["code_md"] = out / "code.md"
+
+    index = [f"# Benchmark report: {run_dir}\n", (out / "results.md").read_text()]
+    index += ["\n" + (out / "code.md").read_text().replace("# Code", "## Code"), "\n## Learning curves\n"]
     index += [f"![{p.stem}]({p.relative_to(out).as_posix()})\n" for p in written["curves"]]  # type: ignore[union-attr]
     index += ["\n## Stability (paper Fig. 3 left, Fig. 7-8)\n"]
     index += [f"![{p.stem}]({p.relative_to(out).as_posix()})\n" for p in written["stability"]]  # type: ignore[union-attr]

@@ -35,6 +35,7 @@ from benchmark.launchers import (
     is_complete,
     job_dir,
     move_aside,
+    source_version,
 )
 from benchmark.presets import PAPER_ENVS, get_preset
 
@@ -216,6 +217,47 @@ def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> 
 
 
 # ---------------------------------------------------------------------------------------------------- runner
+def test_jobs_record_the_commit_of_the_code_and_the_report_names_it(tmp_path: Path, fakezoo: Path) -> None:
+    out = tmp_path / "run"
+    assert bench_run.main(_fake_args(out, ["CartPole-v1"])) == 0
+    expected = source_version(ROOT)
+    for marker in (out / "jobs").glob(f"**/{DONE}"):
+        assert json.loads(marker.read_text())["source"] == expected
+        assert json.loads((marker.parent / "job.json").read_text())["source"] == expected
+    report.write_report(out)
+    code = (out / "report" / "code.md").read_text()
+    if expected["commit"] is not None:  # a git checkout (CI's clean clone is one)
+        assert expected["commit"][:12] in code and "4 job(s)" in code
+    assert "## Code" in (out / "report" / "report.md").read_text()
+    # a job made before the runner recorded its commit
+    marker = next((out / "jobs").glob(f"**/{DONE}"))
+    data = json.loads(marker.read_text())
+    del data["source"]
+    marker.write_text(json.dumps(data))
+    assert report.describe_source(marker) == "not recorded"
+    report.write_report(out)
+    assert "not recorded: 1 job(s)" in (out / "report" / "code.md").read_text()
+
+
+def test_source_version_sees_uncommitted_changes_and_trees_without_git(tmp_path: Path) -> None:
+    assert source_version(tmp_path) == {"commit": None, "dirty": None}
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    repo = tmp_path / "repo"
+    (repo / "staq_sb3").mkdir(parents=True)
+    (repo / "staq_sb3" / "x.py").write_text("a = 1\n")
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}  # fmt: skip
+    for cmd in (["init", "-q"], ["add", "-A"], ["commit", "-qm", "x"]):
+        subprocess.run(["git", "-C", str(repo), *cmd], check=True, env=env)
+    head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert source_version(repo) == {"commit": head, "dirty": False}
+    (repo / "notes.txt").write_text("not source\n")  # outside SOURCE_PATHS: still clean
+    assert source_version(repo)["dirty"] is False
+    (repo / "staq_sb3" / "x.py").write_text("a = 2\n")
+    assert source_version(repo) == {"commit": head, "dirty": True}
+
+
 def test_resume_skips_finished_jobs(tmp_path: Path, fakezoo: Path) -> None:
     out = tmp_path / "run"
     assert bench_run.main(_fake_args(out, ["CartPole-v1"])) == 0
