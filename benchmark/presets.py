@@ -1,9 +1,9 @@
-"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``paper`` and ``ablation-m``.
+"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``paper``, ``ablation-m`` and ``ablation-m-cpu``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
 :func:`benchmark.grid.expand_grid`). The ``paper`` and ``ablation-m`` presets add none: they are the
-paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke``, ``cpu`` and ``minatar-cnn`` shrink the budgets
+paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke``, ``cpu``, ``minatar-cnn`` and ``ablation-m-cpu`` shrink the budgets
 that are counted in environment steps (learning starts, policy update interval, entropy decay,
 exploration decay, rollout length) so that short runs still learn something.
 """
@@ -115,6 +115,17 @@ MINATAR_CNN_OVERRIDES: dict[str, dict[str, str]] = {
     "dqn": {"learning_starts": "1000", "exploration_fraction": "0.1", "target_update_interval": "1000"},
 }
 
+# --- ablation-m-cpu: the memory ablation (paper Fig. 3 right) at a budget where every M fills its stack -----------
+CPU_MEMORY_SIZES: tuple[int, ...] = (1, 5, 50, 300)
+"""M of the CPU memory ablation: the paper's "M > 5 seems sufficient" on Acrobot, bracketed."""
+
+ABLATION_M_CPU_OVERRIDES: dict[str, dict[str, str]] = {
+    # StaQ: a policy update every 500 steps, 400 in 200K steps, so that M=300 fills at 150K and then runs 100
+    # updates with a full stack (at the paper's 5000, 200K steps give 40 updates: M=50 and M=300 would be one
+    # run); entropy annealed over the first 50K steps as in the cpu preset
+    "staq": {"policy_update_interval": "500", "learning_starts": "1000", "ent_decay_steps": "50000"},
+}
+
 PRESETS: dict[str, Preset] = {
     preset.name: preset
     for preset in (
@@ -170,6 +181,17 @@ PRESETS: dict[str, Preset] = {
             steps=5_000_000,
             eval_freq=100_000,
             eval_episodes=50,
+        ),
+        Preset(
+            name="ablation-m-cpu",
+            description="StaQ memory ablation M in {1,5,50,300} on Acrobot-v1, 2 seeds, 200K steps (every stack fills)",
+            algos=tuple(f"staq-M{m}" for m in CPU_MEMORY_SIZES),
+            envs=("Acrobot-v1",),
+            seeds=(0, 1),
+            steps=200_000,
+            eval_freq=10_000,
+            eval_episodes=5,
+            overrides=ABLATION_M_CPU_OVERRIDES,
         ),
     )
 }

@@ -206,6 +206,18 @@ def test_minatar_cnn_preset_compares_cnn_and_mlp_policies_of_staq_and_dqn() -> N
             assert int(dict(job.hyperparams)["policy_update_interval"]) * 10 <= job.steps
 
 
+def test_cpu_memory_ablation_fills_every_stack_and_runs_with_it_full() -> None:
+    preset = get_preset("ablation-m-cpu")
+    jobs = preset.jobs()
+    sizes = sorted({int(dict(job.hyperparams)["memory_size"]) for job in jobs})
+    assert sizes == [1, 5, 50, 300] and preset.envs == ("Acrobot-v1",) and len(preset.seeds) >= 2
+    for job in jobs:
+        params = dict(job.hyperparams)
+        updates = (job.steps - int(params["learning_starts"])) // int(params["policy_update_interval"])
+        # the largest stack fills, then lives through at least a fifth of the run's updates full
+        assert updates - int(params["memory_size"]) >= updates // 5, (job.label, updates)
+
+
 def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> None:
     args = bench_run.parse_args(["--preset", "smoke", "--envs", "CartPole-v1", "--steps", "500", "--out", "x",
                                  "--hyperparams", "ppo.n_epochs:2", "gamma:0.9"])  # fmt: skip
