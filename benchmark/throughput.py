@@ -11,7 +11,11 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
    step of batch 256 per environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network,
    n_envs = 1 and 8; and StaQ M = 300 without its worker thread (``overlap_acting`` and
    ``overlap_targets`` off: one core, as DQN) / DQN;
-3b. the NaN/inf check of each environment step's data (``staq_sb3.guards``) / a ``learn()`` step (goal 2%);
+3b. ``--only threads``: ``learn()`` under torch's default threads, ``torch.set_num_threads(1)`` and
+   ``OMP_NUM_THREADS=1`` (fresh processes): StaQ M = 300 / DQN and StaQ's worker thread on / off;
+3c. ``--only overlap``: what a second thread can gain on this machine: acting on a worker thread beside a
+   gradient step, each timed alone and together (cores that slow each other cap the worker's gain);
+3d. the NaN/inf check of each environment step's data (``staq_sb3.guards``) / a ``learn()`` step (goal 2%);
 4. resident memory of StaQ M = 300 and DQN (fresh subprocesses), stack bytes / raw weight bytes;
 5. on CUDA only: deterministic acting steps/s on DiscreteHopper-v4 (paper DQN: 1460, StaQ: 640),
    training M = 300 / M = 1, and device-to-host synchronisations per training step;
@@ -334,7 +338,90 @@ def thread_settings(root: str, steps: int, rounds: int) -> list[Result]:
     return results
 
 
-# -- 3c. the finite-data check of every environment step ----------------------------------------
+# -- 3c. what two threads gain on this machine: acting beside a gradient step -----------------
+def overlap_capacity(repeats: int, rounds: int = 3, memory_size: int = 300) -> list[Result]:
+    """How much StaQ's worker thread can gain here: the acting forward (M=300 stack, batch 1, on a worker thread
+    set up as StaQ's) and a gradient step (critic forward/backward + twin targets, batch 256, on this thread),
+    each timed alone and then both at once. On two cores that do not slow each other, "together / alone" is
+    ~1 for both and the overlap speedup approaches ``(act + grad) / max(act, grad)``; on cores that share
+    their execution units or memory bandwidth, both slow down and a worker gains little."""
+    import threading
+
+    from staq_sb3.threads import worker_initializer
+
+    cpu = th.device("cpu")
+    space, n_actions = spaces.Box(-1, 1, (OBS_DIM,)), spaces.Discrete(N_ACTIONS)
+    policy = StaQPolicy(space, n_actions, lambda _: 1e-4, memory_size=memory_size)
+    for _ in range(memory_size):
+        policy.actor.push(policy.q_net, 1.0 / memory_size)
+    obs, batch = th.randn(1, OBS_DIM, device=cpu), th.randn(256, OBS_DIM, device=cpu)
+    actions, targets = th.randint(0, N_ACTIONS, (256, 1)), th.randn(256, 1)
+    optimizer = th.optim.Adam(policy.q_net.parameters(), 1e-4)
+
+    def act() -> None:
+        with th.no_grad():
+            policy.logits(obs)
+
+    def grad() -> None:
+        with th.no_grad():
+            policy.q_net_targets.q_values(batch)
+        loss = ((policy.q_net(batch).gather(1, actions) - targets) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    def per_call(fn: Callable[[], None], n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - start) / n
+
+    n_act, n_grad = 10 * repeats, 20 * repeats
+    per_call(act, 10), per_call(grad, 10)  # warm-up
+    samples: dict[str, list[float]] = {"act": [], "grad": [], "act together": [], "grad together": []}
+    for _ in range(rounds):
+        samples["act"].append(per_call(act, n_act))
+        samples["grad"].append(per_call(grad, n_grad))
+        beside: dict[str, float] = {}
+
+        def worker() -> None:
+            worker_initializer()
+            beside["act"] = per_call(act, n_act)
+
+        thread = threading.Thread(target=worker)
+        thread.start()
+        samples["grad together"].append(per_call(grad, n_grad))
+        thread.join()
+        samples["act together"].append(beside["act"])
+    t = {name: statistics.median(values) for name, values in samples.items()}
+    serial, overlapped = t["act"] + t["grad"], max(t["act together"], t["grad together"])
+    return [
+        Result(
+            f"acting forward M={memory_size} on a worker thread, beside a gradient step / alone",
+            t["act together"] / t["act"],
+            None,
+            "<=",
+            f"together {t['act together'] * 1e3:.2f} ms, alone {t['act'] * 1e3:.2f} ms",
+        ),
+        Result(
+            "gradient step (batch 256), beside acting on a worker thread / alone",
+            t["grad together"] / t["grad"],
+            None,
+            "<=",
+            f"together {t['grad together'] * 1e3:.2f} ms, alone {t['grad'] * 1e3:.2f} ms",
+        ),
+        Result(
+            "speedup two threads can give an acting + gradient step here: serial / overlapped",
+            serial / overlapped,
+            None,
+            ">=",
+            f"serial {serial * 1e3:.2f} ms, overlapped {overlapped * 1e3:.2f} ms "
+            f"(on two independent cores: {serial / max(t['act'], t['grad']):.2f})",
+        ),
+    ]
+
+
+# -- 3d. the finite-data check of every environment step ----------------------------------------
 def step_check_cost(
     device: th.device,
     steps: int,
@@ -615,7 +702,7 @@ def machine_description(device: th.device, threads: int) -> str:
     )
 
 
-SECTIONS = ("acting", "update", "learn", "threads", "checks", "memory", "gpu", "conv")
+SECTIONS = ("acting", "update", "learn", "threads", "overlap", "checks", "memory", "gpu", "conv")
 """What ``--only`` can name; every section but ``conv`` (NatureCNN stacks of ~2 GB) runs by default."""
 
 
@@ -649,6 +736,7 @@ def main(argv: list[str] | None = None) -> None:
         ("update", lambda: policy_update_cost(device, max(3, repeats // 4))),
         ("learn", lambda: learn_throughput(device, steps, rounds)),
         ("threads", lambda: thread_settings(root, steps, rounds) if device.type == "cpu" else []),
+        ("overlap", lambda: overlap_capacity(repeats) if device.type == "cpu" else []),
         ("checks", lambda: step_check_cost(device, steps, rounds)),
         ("memory", lambda: memory(root)),
     ]

@@ -1,5 +1,6 @@
 """Smoke tests of benchmark.timing and benchmark.throughput (tiny budgets: they check the machinery, not speed)."""
 
+import math
 from pathlib import Path
 
 import torch as th
@@ -43,6 +44,13 @@ def test_throughput_step_check_section_reports_a_ratio() -> None:
     )
     assert result.name == "finite-data check / learn() step, n_envs=2, StaQ M=1"
     assert 0 < result.measured < 1 and result.goal == 0.02
+
+
+def test_overlap_capacity_times_acting_and_a_gradient_step_alone_and_together() -> None:
+    rows = throughput.overlap_capacity(repeats=1, rounds=1, memory_size=3)
+    assert [r.name.split(" ")[0] for r in rows] == ["acting", "gradient", "speedup"]
+    assert all(r.measured > 0 and math.isfinite(r.measured) and r.goal is None for r in rows)
+    assert "M=3 " in rows[0].name and "serial" in rows[2].detail
 
 
 def test_conv_throughput_rows_report_ratios() -> None:
