@@ -611,10 +611,20 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
         for batch in (1, 8):
             space = policy.observation_space
             obs = th.as_tensor(np.stack([space.sample() for _ in range(batch)]), device=device)
+            actor = policy.actor
+
+            def forward(direct: bool) -> float:
+                actor.direct = direct  # the ConvMLPPlan path (default), or vmap of functional_call
+                try:
+                    return median_time(lambda: policy.logits(obs), n, sync)
+                finally:
+                    actor.direct = True
+
             with th.no_grad():
                 times = interleaved(
                     {
-                        "forward": lambda: median_time(lambda: policy.logits(obs), n, sync),
+                        "forward": lambda: forward(True),
+                        "vmap": lambda: forward(False),
                         "read": lambda: median_time(lambda: buffer.sum(), n, sync),
                     },
                     rounds=3 if kind == "nature" else 10,
@@ -625,8 +635,8 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
                     times["forward"] / times["read"],
                     2.0 if kind == "minatar" else None,
                     "<=",
-                    f"forward (vmap of functional_call) {times['forward'] * 1e3:.1f} ms; reading {n_bytes / 1e6:.0f} MB "
-                    f"{times['read'] * 1e3:.1f} ms ({n_bytes / times['read'] / 1e9:.1f} GB/s)",
+                    f"forward {times['forward'] * 1e3:.1f} ms (vmap of functional_call {times['vmap'] * 1e3:.1f} ms); "
+                    f"reading {n_bytes / 1e6:.0f} MB {times['read'] * 1e3:.1f} ms ({n_bytes / times['read'] / 1e9:.1f} GB/s)",
                 )
             )
     return results

@@ -19,14 +19,18 @@ import copy
 import itertools
 import numbers
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import ClassVar
 
 import torch as th
+import torch.nn.functional as F
+from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 from torch.func import functional_call, vmap
 
 from staq_sb3 import kernels
 from staq_sb3.epmd import PolicyUpdate
+from staq_sb3.torch_layers import MinAtarCNN
 
 LAYOUT_VERSION = 2
 """Saved with an MLP stack as the ``layout_version`` buffer. 2: ``weight_i`` is ``(slot, in, out)`` (``h @ W``)."""
@@ -281,6 +285,75 @@ def _slot_name(name: str) -> str:
     return "slot__" + name.replace(".", "__")
 
 
+@dataclass(frozen=True)
+class _Layer:
+    """A convolution or linear layer of a :class:`ConvMLPPlan`: its parameters' names, then the activation."""
+
+    weight: str
+    bias: str
+    activation: nn.Module | None
+    stride: tuple[int, ...] = (1, 1)
+    padding: tuple[int, ...] = (0, 0)
+
+
+@dataclass(frozen=True)
+class ConvMLPPlan:
+    """How to run a stack of conv-body + MLP-head networks without ``vmap``: convolutions, then linear layers.
+
+    :param channels_last: the observation is ``(batch, H, W, C)`` and is permuted first (``MinAtarCNN``)
+    :param convs: the body's ``Conv2d`` layers, input to output, each followed by its activation
+    :param linears: the ``Linear`` layers after the flattening (the extractor's, then the head's)
+    """
+
+    channels_last: bool
+    convs: tuple[_Layer, ...]
+    linears: tuple[_Layer, ...]
+
+
+def _stateless(module: nn.Module) -> bool:
+    return not any(True for _ in itertools.chain(module.parameters(), module.buffers()))
+
+
+def _activate(h: th.Tensor, activation: nn.Module | None) -> th.Tensor:
+    """``activation(h)`` for a freshly computed ``h`` (ReLU in place: no second tensor of that size)."""
+    if activation is None:
+        return h
+    return h.relu_() if type(activation) is nn.ReLU else activation(h)
+
+
+def conv_mlp_plan(net: nn.Module) -> ConvMLPPlan | None:
+    """A :class:`ConvMLPPlan` for ``net`` if it is a features extractor of a known forward (SB3's ``NatureCNN``,
+    ``MinAtarCNN``: ``linear(cnn(x))``) followed by a ``q_net`` MLP head, with plain convolutions (no groups,
+    dilation or padding mode) and parameter-free activations; else None (the networks run with ``vmap``)."""
+    extractor, head = getattr(net, "features_extractor", None), getattr(net, "q_net", None)
+    if type(extractor) not in (NatureCNN, MinAtarCNN) or not isinstance(head, nn.Sequential):
+        return None
+    if any(True for _ in net.buffers()):
+        return None
+    cnn, linear = list(extractor.cnn), [*extractor.linear, *head]
+    if not cnn or type(cnn[-1]) is not nn.Flatten or len(cnn) % 2 != 1 or len(linear) % 2 != 1:
+        return None
+    convs = []
+    for i in range(0, len(cnn) - 1, 2):
+        conv, act = cnn[i], cnn[i + 1]
+        plain = type(conv) is nn.Conv2d and conv.groups == 1 and conv.dilation == (1, 1)
+        if not plain or conv.padding_mode != "zeros" or conv.bias is None or isinstance(conv.padding, str):
+            return None
+        if not _stateless(act):
+            return None
+        prefix = f"features_extractor.cnn.{i}"
+        convs.append(_Layer(f"{prefix}.weight", f"{prefix}.bias", act, tuple(conv.stride), tuple(conv.padding)))
+    names = [f"features_extractor.linear.{i}" for i in range(len(extractor.linear))]
+    names += [f"q_net.{i}" for i in range(len(head))]
+    linears = []
+    for i in range(0, len(linear), 2):
+        layer, act = linear[i], (linear[i + 1] if i + 1 < len(linear) else None)
+        if type(layer) is not nn.Linear or layer.bias is None or (act is not None and not _stateless(act)):
+            return None
+        linears.append(_Layer(f"{names[i]}.weight", f"{names[i]}.bias", act))
+    return ConvMLPPlan(bool(getattr(extractor, "channels_last", False)), tuple(convs), tuple(linears))
+
+
 class StackedModule(QStack):
     """The generic layout: a ring of up to ``capacity`` whole networks of any architecture.
 
@@ -290,6 +363,13 @@ class StackedModule(QStack):
     ``torch.func.vmap`` over ``functional_call`` of the template, which is kept in eval mode (stored
     networks are frozen: BatchNorm uses its running statistics, Dropout is off) and outside the module
     tree (it holds no tensors: its parameters live on the meta device).
+
+    A conv body with an MLP head of a known forward (``NatureCNN``, ``MinAtarCNN``; :func:`conv_mlp_plan`)
+    runs without ``vmap``, from the same buffers: the first convolution of every slot on the shared input is
+    one matrix product over the input's patches (for small batches; one convolution with ``n_slots x C``
+    output channels otherwise), the next ones are grouped convolutions (a group per slot), and the linear
+    layers are batched products. Same results to float32 rounding, at a fraction of ``vmap``'s time on small
+    batches (``benchmark.throughput --only conv``); :attr:`direct` = False forces ``vmap``.
 
     :param template: a module mapping a batch of stack inputs to Q-values ``(batch, n_actions)``; any
         module whose ``named_parameters()`` / ``named_buffers()`` have the template's names and shapes
@@ -311,6 +391,9 @@ class StackedModule(QStack):
             self.register_buffer(_slot_name(name), tensor.new_zeros(capacity, *tensor.shape))
             self._names.append((name, _slot_name(name)))
         self._n_params = sum(1 for _ in template.named_parameters())
+        self._plan = conv_mlp_plan(template)
+        self.direct = self._plan is not None
+        """Evaluate with the :class:`ConvMLPPlan` (when the template has one) rather than ``vmap``."""
         object.__setattr__(self, "_template", template.to("meta"))  # not a submodule: no state, no .train()
 
     def _sources(self, q_net: nn.Module) -> dict[str, th.Tensor]:
@@ -344,11 +427,46 @@ class StackedModule(QStack):
         out = []
         for lo in range(start, stop, per_call):
             chunk = slice(lo, min(lo + per_call, stop))
+            if self.direct and self._plan is not None and isinstance(x, th.Tensor):
+                out.append(self._run_plan(self._plan, x, chunk))
+                continue
             stacked = [(name, getattr(self, key)[chunk]) for name, key in self._names]
             params = dict(stacked[: self._n_params])
             buffers = dict(stacked[self._n_params :])
             out.append(vmap(self._run, in_dims=(0, 0, None))(params, buffers, x))
         return out[0] if len(out) == 1 else th.cat(out)
+
+    im2col_limit = 1 << 22
+    """The first convolution is a product over the input's patches while they hold at most this many floats."""
+
+    def _run_plan(self, plan: ConvMLPPlan, x: th.Tensor, chunk: slice) -> th.Tensor:
+        """The networks of ``chunk`` on the shared batch ``x``, by ``plan``: ``(n_slots, batch, n_actions)``."""
+
+        def stored(name: str) -> th.Tensor:
+            return getattr(self, _slot_name(name))[chunk]
+
+        h = x.permute(0, 3, 1, 2) if plan.channels_last else x  # (batch, C, H, W)
+        batch, n = h.shape[0], chunk.stop - chunk.start
+        for i, conv in enumerate(plan.convs):
+            w, b = stored(conv.weight), stored(conv.bias)  # (n, C_out, C_in, kh, kw), (n, C_out)
+            c_out, c_in, kh, kw = w.shape[1:]
+            if i > 0:  # a different input per slot: one group per slot
+                h = F.conv2d(h, w.reshape(n * c_out, c_in, kh, kw), b.reshape(-1), conv.stride, conv.padding, groups=n)
+            else:  # the shared input: every slot's filters are output channels of one convolution
+                height = (h.shape[2] + 2 * conv.padding[0] - kh) // conv.stride[0] + 1
+                width = (h.shape[3] + 2 * conv.padding[1] - kw) // conv.stride[1] + 1
+                if batch * c_in * kh * kw * height * width <= self.im2col_limit:
+                    patches = F.unfold(h, (kh, kw), padding=conv.padding, stride=conv.stride)  # (batch, C_in kh kw, L)
+                    h = th.matmul(w.reshape(n * c_out, -1), patches).add_(b.reshape(1, -1, 1))
+                    h = h.view(batch, n * c_out, height, width)
+                else:
+                    h = F.conv2d(h, w.reshape(n * c_out, c_in, kh, kw), b.reshape(-1), conv.stride, conv.padding)
+            h = _activate(h, conv.activation)
+        h = h.reshape(batch, n, -1).transpose(0, 1)  # (n, batch, C H W): each slot's flattened output
+        for layer in plan.linears:
+            h = th.baddbmm(stored(layer.bias).unsqueeze(1), h, stored(layer.weight).transpose(1, 2))
+            h = _activate(h, layer.activation)
+        return h
 
     def extra_repr(self) -> str:
         return f"template={type(self._template).__name__}, n_actions={self.n_actions}, capacity={self.capacity}, len={len(self)}"

@@ -61,3 +61,4 @@ def test_conv_throughput_rows_report_ratios() -> None:
         "acting forward, batch 8, M=4, MinAtar-sized CNN / bandwidth floor",
     ]
     assert rows[0].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
+    assert all("vmap of functional_call" in r.detail for r in rows[1:])  # both paths, side by side

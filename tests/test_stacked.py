@@ -1,8 +1,10 @@
 import copy
 import itertools
 
+import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from templates import TEMPLATES, randomize
 from torch import nn
 
@@ -311,3 +313,58 @@ def test_module_stack_rejects_a_network_of_another_architecture():
     with pytest.raises(ValueError, match="missing"):
         policy.actor.push(TEMPLATES["batchnorm"].make_policy().q_net)
     assert len(policy.actor) == 0
+
+
+# -- the direct (no-vmap) evaluation of conv-body + MLP-head stacks ---------------------------------------
+def test_conv_stacks_run_without_vmap_and_agree_with_it(template):
+    """NatureCNN and MinAtarCNN critics run by their ConvMLPPlan, with vmap's results (to float32 rounding),
+    on small batches (the patch product) and large ones (one convolution with every slot's filters)."""
+    policy = template.make_policy(memory_size=3)
+    stack = policy.actor
+    assert getattr(stack, "direct", False) == (template.name in ("cnn", "minatar"))
+    if not getattr(stack, "direct", False):
+        return
+    pushed_critics(policy, 3, weights=[0.5, 1.0, 2.0])
+    for batch in (1, 5):
+        x = policy.features(template.sample_obs(policy, batch))
+        with th.no_grad():
+            direct_q, direct_logits = stack.q_values(x), stack(x)
+            stack.im2col_limit = 0  # the large-batch branch
+            conv_q = stack.q_values(x)
+            stack.im2col_limit, stack.direct = StackedModule.im2col_limit, False
+            vmap_q, vmap_logits = stack.q_values(x), stack(x)
+            stack.direct = True
+        scale = float(vmap_q.abs().max())
+        assert scale > 0
+        th.testing.assert_close(direct_q, vmap_q, rtol=1e-5, atol=1e-5 * scale)
+        th.testing.assert_close(conv_q, vmap_q, rtol=1e-5, atol=1e-5 * scale)
+        th.testing.assert_close(direct_logits, vmap_logits, rtol=1e-5, atol=1e-5 * scale)
+
+
+def test_conv_plan_is_only_made_for_forwards_it_knows():
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    from staq_sb3.stacked import conv_mlp_plan
+
+    image = spaces.Box(0, 255, (1, 36, 36), np.uint8)
+
+    class Net(nn.Module):
+        def __init__(self, extractor: nn.Module) -> None:
+            super().__init__()
+            self.features_extractor, self.q_net = extractor, nn.Sequential(nn.Linear(16, 3))
+
+    plan = conv_mlp_plan(Net(NatureCNN(image, features_dim=16)))
+    assert plan is not None and len(plan.convs) == 3 and len(plan.linears) == 2 and not plan.channels_last
+    assert [c.stride for c in plan.convs] == [(4, 4), (2, 2), (1, 1)]
+
+    class OwnForward(NatureCNN):  # a subclass may change forward(): not ours to reorder
+        def forward(self, observations: th.Tensor) -> th.Tensor:
+            return super().forward(observations) * 2
+
+    assert conv_mlp_plan(Net(OwnForward(image, features_dim=16))) is None
+    grouped = NatureCNN(spaces.Box(0, 255, (2, 36, 36), np.uint8), features_dim=16)
+    grouped.cnn[0] = nn.Conv2d(2, 32, 8, stride=4, groups=2)
+    assert conv_mlp_plan(Net(grouped)) is None
+    with_norm = NatureCNN(image, features_dim=16)
+    with_norm.cnn[1] = nn.BatchNorm2d(32)  # an activation slot holding state
+    assert conv_mlp_plan(Net(with_norm)) is None
