@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import pathlib
 import zipfile
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -24,7 +24,7 @@ from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_up
 from staq_sb3.guards import DataGuards, check_observation
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack
-from staq_sb3.threads import available_cores, threads_beside_worker, worker_initializer
+from staq_sb3.threads import Worker, overlap_enabled, threads_beside_worker
 from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
@@ -188,7 +188,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         # Logits of self._last_obs under the current policy, possibly still being computed by the
         # worker thread; recomputed when None (not saved)
         self._last_logits: th.Tensor | Future | None = None
-        self._executor: ThreadPoolExecutor | None = None
+        self._worker = Worker()  # overlap_acting / overlap_targets (staq_sb3.threads)
         # Critic loss summed since the last log dump (a device tensor), and its number of terms
         self._loss_sum: th.Tensor | None = None
         self._loss_count = 0
@@ -291,20 +291,6 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         stored[ended] = final
         return logits, stored
 
-    def _use_overlap(self, setting: bool | None) -> bool:
-        """``overlap_acting`` or ``overlap_targets``: as set, or by default on CPU with >= 2 cores."""
-        if setting is None:
-            return self.device.type == "cpu" and available_cores() >= 2
-        return setting
-
-    def _worker(self) -> ThreadPoolExecutor:
-        """The worker thread (one, so its jobs run in submission order), with one intra-op thread."""
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(
-                max_workers=1, thread_name_prefix="staq-worker", initializer=worker_initializer
-            )
-        return self._executor
-
     def _worker_idle(self) -> bool:
         """No acting job of the worker is still running (a prefetched minibatch would queue behind it)."""
         return not (isinstance(self._last_logits, Future) and not self._last_logits.done())
@@ -323,9 +309,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
         terminal = _stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
-        if self._use_overlap(self.overlap_acting):
+        if overlap_enabled(self.overlap_acting, self.device):
             # Runs while the critic trains; the next action and any read of this row wait for it
-            future = self._worker().submit(self._next_state_logits, _copy_observations(new_obs), terminal, ended)
+            future = self._worker.submit(self._next_state_logits, _copy_observations(new_obs), terminal, ended)
             self._last_logits = future
             replay_buffer.store_next_logits(lambda: future.result()[1])
         else:
@@ -361,7 +347,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
                 y = self._td_target(data.next_observations, data.next_logits, data.rewards, data.dones, tau)
             return data, y
 
-        overlap = self._use_overlap(self.overlap_targets)
+        overlap = overlap_enabled(self.overlap_targets, self.device)
         loss_sum = th.zeros((), device=self.device)
         prefetched: Future | None = None
         for step in range(gradient_steps):
@@ -370,7 +356,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             prefetched = None
             targets_change = (self._n_updates + 1) % self.target_update_interval == 0
             if overlap and step + 1 < gradient_steps and not targets_change and self._worker_idle():
-                prefetched = self._worker().submit(minibatch)  # the next target, beside this step
+                prefetched = self._worker.submit(minibatch)  # the next target, beside this step
             q = self.q_net(data.observations).gather(1, data.actions.long())
             loss = F.mse_loss(q, y)
             loss_sum += loss.detach()
@@ -492,7 +478,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> SelfStaQ:
         # The worker thread and the main thread's intra-op threads share the cores (staq_sb3.threads)
-        beside_worker = self._use_overlap(self.overlap_acting) or self._use_overlap(self.overlap_targets)
+        beside_worker = overlap_enabled(self.overlap_acting, self.device) or overlap_enabled(
+            self.overlap_targets, self.device
+        )
         try:
             with threads_beside_worker(beside_worker):
                 return super().learn(
@@ -515,11 +503,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             self.replay_buffer.resolve_pending()
 
     def __getstate__(self) -> dict[str, Any]:
-        # The worker thread and its pending result cannot be pickled (copy.deepcopy, pickle.dumps)
+        # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the worker copies as a new one
         self._join_acting()
-        state = self.__dict__.copy()
-        state["_executor"] = None
-        return state
+        return self.__dict__.copy()
 
     # -- saving ------------------------------------------------------------------------------
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
@@ -529,7 +515,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
 
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_executor", "_ent_schedule"]
+        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_worker", "_ent_schedule"]
         excluded += ["_loss_sum", "_loss_count"]
         return [*super()._excluded_save_params(), *excluded]
 
@@ -542,7 +528,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         if isinstance(path, (str, pathlib.Path)):
             _check_staq_save_file(path)
         model = super().load(path, env=env, **kwargs)
-        model._last_logits, model._executor, model._loss_sum = None, None, None
+        model._last_logits, model._loss_sum = None, None
         return model
 
 

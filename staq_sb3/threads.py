@@ -12,19 +12,24 @@ on one worker thread while the main thread takes the critic's gradient step (``o
 - the main thread's own intra-op threads (torch's default: one per core) plus the worker exceed the
   cores, so the worker and the gradient step slow each other down.
 
-:func:`worker_initializer` makes the worker single-threaded, and :func:`threads_beside_worker` caps
-the main thread at the cores the worker leaves free, for the duration of ``learn()``.
+:class:`Worker` is that thread: :func:`worker_initializer` makes it single-threaded, and
+:func:`threads_beside_worker` caps the main thread at the cores the worker leaves free, for the
+duration of ``learn()``. :func:`overlap_enabled` decides whether StaQ uses it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import torch as th
 
-__all__ = ["available_cores", "threads_beside_worker", "worker_initializer"]
+__all__ = ["Worker", "available_cores", "overlap_enabled", "threads_beside_worker", "worker_initializer"]
+
+T = TypeVar("T")
 
 
 def available_cores() -> int:
@@ -60,3 +65,39 @@ def threads_beside_worker(active: bool) -> Iterator[int]:
         yield inside
     finally:
         th.set_num_threads(threads)
+
+
+def overlap_enabled(setting: bool | None, device: th.device) -> bool:
+    """StaQ's ``overlap_acting`` / ``overlap_targets``: as set, or by default on CPU with >= 2 cores."""
+    if setting is None:
+        return device.type == "cpu" and available_cores() >= 2
+    return setting
+
+
+class Worker:
+    """StaQ's worker thread, started by the first :meth:`submit`: one thread, so that its jobs run in
+    submission order, computing with one intra-op thread (:func:`worker_initializer`).
+
+    A copy (``copy.deepcopy``, ``pickle``) is a new worker that has not started: a thread cannot be copied.
+    """
+
+    def __init__(self) -> None:
+        self._executor: ThreadPoolExecutor | None = None
+
+    @property
+    def started(self) -> bool:
+        return self._executor is not None
+
+    def submit(self, fn: Callable[..., T], /, *args: Any) -> Future[T]:
+        """Run ``fn(*args)`` on the worker thread after the jobs submitted before it."""
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="staq-worker", initializer=worker_initializer
+            )
+        return self._executor.submit(fn, *args)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._executor = None

@@ -258,7 +258,7 @@ def test_model_pickles_and_forgets_the_worker_thread():
 
     model = StaQ("MlpPolicy", "CartPole-v1", seed=0, overlap_acting=True, **FAST).learn(200)
     clone = copy.deepcopy(model)
-    assert clone._executor is None
+    assert model._worker.started and not clone._worker.started  # a copy starts its own thread
     obs = np.zeros((3, 4), np.float32)
     np.testing.assert_array_equal(clone.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert pickle.loads(pickle.dumps(model.replay_buffer)).next_logits.device.type == "cpu"

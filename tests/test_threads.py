@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+import torch as th
 
 from staq_sb3.threads import available_cores
 
@@ -29,7 +30,7 @@ def tasks():
 class Probe(BaseCallback):
     def _on_step(self):
         if self.n_calls == 300:
-            worker = self.model._worker().submit(th.get_num_threads).result()
+            worker = self.model._worker.submit(th.get_num_threads).result()
             self.seen = dict(main_inside=th.get_num_threads(), worker=worker)
         return True
 
@@ -76,3 +77,32 @@ def test_worker_and_main_thread_never_oversubscribe_the_cores(setting):
     # the main thread's intra-op threads leave the worker a core, and come back after learn()
     assert seen["main_inside"] == max(1, min(seen["main_before"], available_cores() - 1)), seen
     assert seen["main_after"] == seen["main_before"], seen
+
+
+def test_worker_runs_jobs_in_submission_order_on_one_single_threaded_thread() -> None:
+    import copy
+    import pickle
+    import threading
+
+    from staq_sb3.threads import Worker
+
+    worker = Worker()
+    assert not worker.started
+    seen: list[int] = []
+    futures = [worker.submit(lambda k=k: seen.append(k) or threading.current_thread().name) for k in range(20)]
+    names = {f.result() for f in futures}
+    assert seen == list(range(20)) and len(names) == 1 and next(iter(names)).startswith("staq-worker")
+    assert worker.submit(th.get_num_threads).result() == 1 and worker.started
+    for clone in (copy.deepcopy(worker), pickle.loads(pickle.dumps(worker))):
+        assert not clone.started and clone.submit(lambda: 7).result() == 7
+
+
+def test_overlap_is_on_by_default_only_on_a_cpu_with_two_cores(monkeypatch: pytest.MonkeyPatch) -> None:
+    from staq_sb3 import threads
+
+    cpu, cuda = th.device("cpu"), th.device("cuda")
+    monkeypatch.setattr(threads, "available_cores", lambda: 2)
+    assert threads.overlap_enabled(None, cpu) and not threads.overlap_enabled(None, cuda)
+    assert threads.overlap_enabled(True, cuda) and not threads.overlap_enabled(False, cpu)
+    monkeypatch.setattr(threads, "available_cores", lambda: 1)
+    assert not threads.overlap_enabled(None, cpu)
