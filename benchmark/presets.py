@@ -1,9 +1,9 @@
-"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``paper``, ``ablation-m`` and ``ablation-m-cpu``.
+"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``beyond-cpu``, ``paper``, ``ablation-m``, ``ablation-m-cpu``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
 :func:`benchmark.grid.expand_grid`). The ``paper`` and ``ablation-m`` presets add none: they are the
-paper's protocol (SPEC Sec. 10) as the config files define it. ``smoke``, ``cpu``, ``minatar-cnn`` and ``ablation-m-cpu`` shrink the budgets
+paper's protocol (SPEC Sec. 10) as the config files define it. the others shrink the budgets
 that are counted in environment steps (learning starts, policy update interval, entropy decay,
 exploration decay, rollout length) so that short runs still learn something.
 """
@@ -115,6 +115,15 @@ MINATAR_CNN_OVERRIDES: dict[str, dict[str, str]] = {
     "dqn": {"learning_starts": "1000", "exploration_fraction": "0.1", "target_update_interval": "1000"},
 }
 
+# --- beyond-cpu: a first look beyond classic control, StaQ, DQN and PPO, MinAtar/Breakout and DiscreteHopper ------
+BEYOND_CPU_OVERRIDES: dict[str, dict[str, str]] = {
+    # the minatar-cnn preset's StaQ and DQN overrides (its MinAtar/Breakout staq and dqn jobs are these jobs)
+    "staq": dict(MINATAR_CNN_OVERRIDES["staq"]),
+    "dqn": dict(MINATAR_CNN_OVERRIDES["dqn"]),
+    # PPO: the cpu preset's horizon (1024 instead of 2048)
+    "ppo": dict(CPU_OVERRIDES["ppo"]),
+}
+
 # --- ablation-m-cpu: the memory ablation (paper Fig. 3 right) at a budget where every M fills its stack -----------
 CPU_MEMORY_SIZES: tuple[int, ...] = (1, 5, 50, 300)
 """M of the CPU memory ablation: the paper's "M > 5 seems sufficient" on Acrobot, bracketed."""
@@ -181,6 +190,17 @@ PRESETS: dict[str, Preset] = {
             steps=5_000_000,
             eval_freq=100_000,
             eval_episodes=50,
+        ),
+        Preset(
+            name="beyond-cpu",
+            description="StaQ, DQN, PPO on MinAtar/Breakout-v1 and DiscreteHopper-v4 (mujoco), 2 seeds, 60K steps",
+            algos=("staq", "dqn", "ppo"),
+            envs=("MinAtar/Breakout-v1", "DiscreteHopper-v4"),
+            seeds=(0, 1),
+            steps=60_000,
+            eval_freq=10_000,
+            eval_episodes=5,
+            overrides=BEYOND_CPU_OVERRIDES,
         ),
         Preset(
             name="ablation-m-cpu",

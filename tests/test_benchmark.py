@@ -206,6 +206,15 @@ def test_minatar_cnn_preset_compares_cnn_and_mlp_policies_of_staq_and_dqn() -> N
             assert int(dict(job.hyperparams)["policy_update_interval"]) * 10 <= job.steps
 
 
+def test_beyond_cpu_preset_shares_its_minatar_jobs_with_the_minatar_cnn_preset() -> None:
+    beyond = {job.relpath: job for job in get_preset("beyond-cpu").jobs()}
+    minatar = {job.relpath for job in get_preset("minatar-cnn").jobs()}
+    shared = {path for path in beyond if path in minatar}
+    assert {beyond[p].label for p in shared} == {"staq", "dqn"} and len(shared) == 4  # Breakout, 2 seeds each
+    assert {job.env for job in beyond.values()} == {"MinAtar/Breakout-v1", "DiscreteHopper-v4"}
+    assert {job.label for job in beyond.values()} == {"staq", "dqn", "ppo"}
+
+
 def test_cpu_memory_ablation_fills_every_stack_and_runs_with_it_full() -> None:
     preset = get_preset("ablation-m-cpu")
     jobs = preset.jobs()
