@@ -410,7 +410,8 @@ def results_markdown(table: pd.DataFrame) -> str:
                 cells.append("")
                 continue
             r = hit.iloc[0]
-            cells.append(f"{_fmt(r.final_mean, 0)} ± {_fmt(r.final_std, 0)} (paper {_fmt_paper(r.paper)})")
+            digits = 0 if abs(r.final_mean) >= 100 else 1  # MinAtar's returns are small numbers
+            cells.append(f"{_fmt(r.final_mean, digits)} ± {_fmt(r.final_std, digits)} (paper {_fmt_paper(r.paper)})")
         summary_rows.append(cells)
     summary = _markdown(["env", *algos], summary_rows)
     return (

@@ -785,3 +785,16 @@ def test_ray_launcher_copies_results_back_without_a_shared_file_system(
     records, _ = report.load_run(out)
     assert sorted(r.job.seed for r in records) == [0, 1]
     assert all((job_dir(out, j) / FAILED).is_file() for j in jobs if j.env == "Fail-v0")
+
+
+def test_results_summary_keeps_a_decimal_for_small_returns() -> None:
+    table = report.pd.DataFrame(
+        [
+            {"env": "MinAtar/Breakout-v1", "algo": "staq", "final_mean": 4.62, "final_std": 0.21, "paper": 37.0,
+             "n_seeds": 2, "steps": "60000"},
+            {"env": "CartPole-v1", "algo": "staq", "final_mean": 337.04, "final_std": 194.7, "paper": 500.0,
+             "n_seeds": 3, "steps": "150000"},
+        ]
+    )  # fmt: skip
+    summary = report.results_markdown(table).split("## Summary")[1]
+    assert "4.6 ± 0.2 (paper 37)" in summary and "337 ± 195 (paper 500)" in summary
