@@ -52,12 +52,13 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.utils import get_device
 
 import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
 from staq_sb3 import MinAtarCNN, StaQ, kernels
 from staq_sb3.policies import CnnPolicy, StaQPolicy
-from staq_sb3.stacked import StackedQNet
+from staq_sb3.stacked import QStack, StackedQNet
 
 ENV_ID = "DiscreteHopper-v4"
 NET_ARCH = [256, 256]
@@ -108,14 +109,17 @@ def device_sync(device: th.device) -> Callable[[], None]:
     return th.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
 
+def fill_stack(stack: QStack, q_net: th.nn.Module) -> None:
+    """Push ``q_net`` until ``stack`` is full, each with weight ``1 / M``: the stack as after ``M`` policy
+    updates (acting and updates read every slot whatever their values)."""
+    while not stack.full:
+        stack.push(q_net, 1.0 / stack.capacity)
+
+
 def full_stack(memory_size: int, device: th.device) -> StackedQNet:
-    """A stack of ``memory_size`` random Hopper-sized networks (what training fills it with)."""
+    """A full stack of ``memory_size`` Hopper-sized networks (SB3's ``create_mlp``, as the critic's head)."""
     stack = StackedQNet(OBS_DIM, N_ACTIONS, NET_ARCH, memory_size).to(device)
-    net = th.nn.Sequential(
-        th.nn.Linear(OBS_DIM, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, N_ACTIONS)
-    ).to(device)
-    for _ in range(memory_size):
-        stack.push(net, 1.0 / memory_size)
+    fill_stack(stack, th.nn.Sequential(*create_mlp(OBS_DIM, N_ACTIONS, NET_ARCH, th.nn.ReLU)).to(device))
     return stack
 
 
@@ -177,8 +181,7 @@ def staq_model(memory_size: int, device: th.device, n_envs: int = 1, **kwargs: A
     params.update(kwargs)
     model = StaQ("MlpPolicy", env, **params)
     model.set_logger(Logger(None, []))
-    for _ in range(memory_size):  # a full stack, as after memory_size iterations
-        model.actor.push(model.q_net, 1.0 / memory_size)
+    fill_stack(model.actor, model.q_net)
     return model
 
 
@@ -352,8 +355,7 @@ def overlap_capacity(repeats: int, rounds: int = 3, memory_size: int = 300) -> l
     cpu = th.device("cpu")
     space, n_actions = spaces.Box(-1, 1, (OBS_DIM,)), spaces.Discrete(N_ACTIONS)
     policy = StaQPolicy(space, n_actions, lambda _: 1e-4, memory_size=memory_size)
-    for _ in range(memory_size):
-        policy.actor.push(policy.q_net, 1.0 / memory_size)
+    fill_stack(policy.actor, policy.q_net)
     obs, batch = th.randn(1, OBS_DIM, device=cpu), th.randn(256, OBS_DIM, device=cpu)
     actions, targets = th.randint(0, N_ACTIONS, (256, 1)), th.randn(256, 1)
     optimizer = th.optim.Adam(policy.q_net.parameters(), 1e-4)
@@ -584,8 +586,7 @@ def conv_policy(kind: str, memory_size: int, device: th.device) -> StaQPolicy:
     else:
         space, n_actions = spaces.Box(0, 255, (4, 84, 84), np.uint8), 6
     policy = CnnPolicy(space, spaces.Discrete(n_actions), lambda _: 1e-4, memory_size=memory_size).to(device)
-    for _ in range(memory_size):
-        policy.actor.push(policy.q_net, 1.0 / memory_size)
+    fill_stack(policy.actor, policy.q_net)
     return policy
 
 
@@ -669,8 +670,7 @@ def conv_learn_throughput(device: th.device, steps: int, rounds: int) -> list[Re
     )
     staq = StaQ("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), memory_size=300, **common)  # type: ignore[arg-type]
     staq.set_logger(Logger(None, []))
-    for _ in range(300):
-        staq.actor.push(staq.q_net, 1.0 / 300)
+    fill_stack(staq.actor, staq.q_net)
     models: dict[str, StaQ | DQN] = {
         "StaQ CNN M=300": staq,
         "DQN": DQN("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), **common),  # type: ignore[arg-type]

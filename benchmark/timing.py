@@ -32,7 +32,7 @@ from stable_baselines3.common.utils import get_device
 from torch import nn
 
 import staq_sb3  # noqa: F401  (registers the discretised MuJoCo ids)
-from benchmark.throughput import learn_rate, machine_description, predict_rate
+from benchmark.throughput import fill_stack, learn_rate, machine_description, predict_rate
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams"
 ZOO_ONLY_KEYS = {"n_timesteps", "policy", "env_wrapper", "n_envs", "normalize", "frame_stack", "callback"}
@@ -73,8 +73,7 @@ def build(label: str, env_id: str, device: th.device) -> BaseAlgorithm:
     model = algorithm_class(algo)("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=0), device=device, seed=0, **kwargs)
     model.set_logger(Logger(None, []))
     if m:
-        for _ in range(int(m)):  # a full stack, as after M policy updates
-            model.actor.push(model.q_net, 1.0 / int(m))
+        fill_stack(model.actor, model.q_net)  # a full stack, as after M policy updates
     return model
 
 
