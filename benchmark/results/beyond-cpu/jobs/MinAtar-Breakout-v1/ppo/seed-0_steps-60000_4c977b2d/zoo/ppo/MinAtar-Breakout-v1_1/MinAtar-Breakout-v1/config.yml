@@ -1,0 +1,28 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 32
+  - - clip_range
+    - lin_0.1
+  - - ent_coef
+    - 0.01
+  - - env_wrapper
+    - - staq_sb3.envs.PaperTimeLimit:
+          max_episode_steps: 5000
+  - - gae_lambda
+    - 0.95
+  - - gamma
+    - 0.99
+  - - learning_rate
+    - lin_2.5e-4
+  - - n_epochs
+    - 3
+  - - n_steps
+    - 1024
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.Tanh)
+  - - vf_coef
+    - 1.0
