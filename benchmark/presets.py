@@ -129,10 +129,10 @@ CPU_MEMORY_SIZES: tuple[int, ...] = (1, 5, 50, 300)
 """M of the CPU memory ablation: the paper's "M > 5 seems sufficient" on Acrobot, bracketed."""
 
 ABLATION_M_CPU_OVERRIDES: dict[str, dict[str, str]] = {
-    # StaQ: a policy update every 500 steps, 400 in 200K steps, so that M=300 fills at 150K and then runs 100
-    # updates with a full stack (at the paper's 5000, 200K steps give 40 updates: M=50 and M=300 would be one
-    # run); entropy annealed over the first 50K steps as in the cpu preset
-    "staq": {"policy_update_interval": "500", "learning_starts": "1000", "ent_decay_steps": "50000"},
+    # StaQ: a policy update every 375 steps, 397 in 150K steps, so that M=300 fills at ~114K and then runs ~97
+    # updates with a full stack (at the paper's 5000, 150K steps give 30 updates: M=50 and M=300 would be one
+    # run); entropy annealed over the first 50K steps as in the cpu preset, whose budget and evaluation it shares
+    "staq": {"policy_update_interval": "375", "learning_starts": "1000", "ent_decay_steps": "50000"},
 }
 
 PRESETS: dict[str, Preset] = {
@@ -204,13 +204,13 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             name="ablation-m-cpu",
-            description="StaQ memory ablation M in {1,5,50,300} on Acrobot-v1, 2 seeds, 200K steps (every stack fills)",
+            description="StaQ memory ablation M in {1,5,50,300} on Acrobot-v1, 2 seeds, 150K steps (every stack fills)",
             algos=tuple(f"staq-M{m}" for m in CPU_MEMORY_SIZES),
             envs=("Acrobot-v1",),
             seeds=(0, 1),
-            steps=200_000,
-            eval_freq=10_000,
-            eval_episodes=5,
+            steps=150_000,
+            eval_freq=5_000,
+            eval_episodes=10,
             overrides=ABLATION_M_CPU_OVERRIDES,
         ),
     )
