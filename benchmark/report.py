@@ -12,7 +12,8 @@ an evaluation is the mean over its episodes) and writes, into ``REPORT_DIR`` (de
   across-seed mean at each evaluation (``--stability normalised``: also divided by ``|mean|``), one panel per
   algorithm, StaQ first, sharing the y axis;
 - ``oscillation.md`` / ``oscillation.csv`` (per (env, algorithm)) and ``oscillation_runs.csv`` (per run): the
-  within-run oscillation, mean absolute change of the return between consecutive evaluations;
+  within-run oscillation, mean absolute change of the return between consecutive evaluations, over the
+  whole run and over its second half, with the second half's worst return;
 - ``ablation_memory.csv`` and ``ablation_memory/<env>.png`` when the run holds memory-ablation jobs (labels
   ``staq-M<m>``, e.g. ``staq-M50``): final return vs M, and learning curves per M;
 - ``code.md``: the commit of the code that made each job (recorded by the runner);
@@ -318,33 +319,49 @@ def final_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
                                        "paper", "seeds"])  # fmt: skip
 
 
+OSCILLATION_RUN_COLUMNS = ["env", "algo", "seed", "n_evals", "oscillation", "oscillation_late", "worst_late"]
+
+
+def second_half(run: RunRecord) -> np.ndarray:
+    """Returns of the evaluations made after half of the run's budget (``timestep > steps / 2``)."""
+    return run.returns[run.timesteps > run.job.steps / 2]
+
+
 def oscillation_runs(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
-    """One row per run: ``env, algo, seed, n_evals, oscillation``."""
-    rows = [
-        {
-            "env": env,
-            "algo": label,
-            "seed": r.job.seed,
-            "n_evals": len(r.returns),
-            "oscillation": oscillation(r.returns),
-        }
-        for (env, label), runs in groups.items()
-        for r in runs
-    ]
-    return pd.DataFrame(rows, columns=["env", "algo", "seed", "n_evals", "oscillation"])
+    """One row per run: ``env, algo, seed, n_evals, oscillation``, and over the second half of the budget
+    (:func:`second_half`, where most runs have learned and the paper's stability claim applies):
+    ``oscillation_late`` and ``worst_late`` (its lowest return, which shows a collapse)."""
+    rows = []
+    for (env, label), runs in groups.items():
+        for r in runs:
+            late = second_half(r)
+            rows.append(
+                {
+                    "env": env,
+                    "algo": label,
+                    "seed": r.job.seed,
+                    "n_evals": len(r.returns),
+                    "oscillation": oscillation(r.returns),
+                    "oscillation_late": oscillation(late),
+                    "worst_late": float(late.min()) if len(late) else math.nan,
+                }
+            )
+    return pd.DataFrame(rows, columns=OSCILLATION_RUN_COLUMNS)
 
 
 def oscillation_table(per_run: pd.DataFrame) -> pd.DataFrame:
-    """Per (env, algorithm): mean and std over seeds of the per-run oscillation."""
+    """Per (env, algorithm): mean and std over seeds of each per-run column of :func:`oscillation_runs`
+    (``oscillation_mean``, ``oscillation_std``, ``oscillation_late_mean``, ...)."""
+    measures = OSCILLATION_RUN_COLUMNS[4:]
+    columns = ["env", "algo", "n_seeds"] + [f"{m}_{s}" for m in measures for s in ("mean", "std")]
     if per_run.empty:
-        return pd.DataFrame(columns=["env", "algo", "n_seeds", "oscillation_mean", "oscillation_std"])
-    grouped = per_run.groupby(["env", "algo"], sort=False)["oscillation"]
-    table = grouped.agg(
-        n_seeds="size",
-        oscillation_mean="mean",
-        oscillation_std=lambda s: float(np.std(s.to_numpy())),
-    )
-    return table.reset_index()
+        return pd.DataFrame(columns=columns)
+    grouped = per_run.groupby(["env", "algo"], sort=False)
+    table = grouped.size().rename("n_seeds").to_frame()
+    for m in measures:
+        table[f"{m}_mean"] = grouped[m].mean()
+        table[f"{m}_std"] = grouped[m].agg(lambda s: float(np.std(s.to_numpy())))
+    return table.reset_index()[columns]
 
 
 def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
@@ -424,14 +441,21 @@ def results_markdown(table: pd.DataFrame) -> str:
 def oscillation_markdown(table: pd.DataFrame) -> str:
     """The oscillation table as markdown."""
     rows = [
-        [r.env, r.algo, f"{_fmt(r.oscillation_mean)} ± {_fmt(r.oscillation_std)}", str(r.n_seeds)]
+        [r.env, r.algo, f"{_fmt(r.oscillation_mean)} ± {_fmt(r.oscillation_std)}",
+         f"{_fmt(r.oscillation_late_mean)} ± {_fmt(r.oscillation_late_std)}",
+         f"{_fmt(r.worst_late_mean)} ± {_fmt(r.worst_late_std)}", str(r.n_seeds)]
         for r in table.itertuples()
-    ]
+    ]  # fmt: skip
     return (
         "# Within-run oscillation\n\nMean absolute change of the return between consecutive evaluations of a "
-        "run, mean ± std over seeds (lower: more stable).\n\n"
-        + _markdown(["env", "algorithm", "oscillation (mean ± std)", "seeds"], rows)
+        "run, mean ± std over seeds (lower: more stable), over the whole run and over its second half (the "
+        "evaluations after half the budget, where most runs have learned), and the lowest return of that "
+        "second half (a collapse shows there).\n\n" + _markdown(OSCILLATION_HEADER, rows)
     )
+
+
+OSCILLATION_HEADER = ["env", "algorithm", "oscillation, whole run", "oscillation, second half",
+                      "worst return, second half", "seeds"]  # fmt: skip
 
 
 def _colors(labels: Sequence[str]) -> dict[str, object]:

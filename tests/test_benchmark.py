@@ -685,8 +685,18 @@ def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand
     assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
     assert summary.loc[("CartPole-v1", "dqn"), "oscillation_mean"] == pytest.approx(25.0)
     assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_mean"] == pytest.approx(15.0)
-    assert "| CartPole-v1 | staq | 10.0 ± 8.2 | 3 |" in Path(written["oscillation_md"]).read_text()
     assert math.isnan(report.oscillation(np.array([3.0])))
+    # second half of the 300-step budget: the evaluations at 200 and 300 steps only
+    assert staq.oscillation_late.tolist() == pytest.approx([10.0, 20.0, 0.0])
+    assert staq.worst_late.tolist() == pytest.approx([20.0, 40.0, 30.0])
+    dqn = per_run[(per_run.env == "CartPole-v1") & (per_run.algo == "dqn")].sort_values("seed")
+    assert dqn.oscillation_late.tolist() == [0.0, 0.0] and dqn.worst_late.tolist() == [100.0, 0.0]
+    assert summary.loc[("CartPole-v1", "dqn"), "worst_late_mean"] == pytest.approx(50.0)
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_late_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_late_mean"] == pytest.approx(15.0)
+    markdown = Path(written["oscillation_md"]).read_text()
+    assert "| CartPole-v1 | staq | 10.0 ± 8.2 | 10.0 ± 8.2 | 30.0 ± 8.2 | 3 |" in markdown
+    assert "| CartPole-v1 | dqn | 25.0 ± 25.0 | 0.0 ± 0.0 | 50.0 ± 50.0 | 2 |" in markdown
 
 
 def test_report_stability_deviation_is_centred_on_the_across_seed_mean() -> None:
