@@ -366,13 +366,16 @@ def oscillation_table(per_run: pd.DataFrame) -> pd.DataFrame:
 
 def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
     """Memory-ablation rows (labels ``staq-M<m>``): ``env, algo, M, n_seeds, final_mean, final_std,
-    oscillation_mean``, sorted by env then M."""
+    late_mean, late_std`` (each run's mean return over the second half of its budget, :func:`second_half`,
+    then mean and std over seeds: less noisy than one final evaluation), ``oscillation_mean``, sorted by
+    env then M."""
     rows = []
     for (env, label), runs in groups.items():
         m = _memory_size(label)
         if m is None:
             continue
         finals = np.array([r.final for r in runs])
+        late = np.array([second_half(r).mean() if len(second_half(r)) else math.nan for r in runs])
         rows.append(
             {
                 "env": env,
@@ -381,12 +384,15 @@ def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFra
                 "n_seeds": len(runs),
                 "final_mean": float(finals.mean()),
                 "final_std": float(finals.std()),
+                "late_mean": float(late.mean()),
+                "late_std": float(late.std()),
                 "oscillation_mean": float(np.nanmean([oscillation(r.returns) for r in runs]))
                 if any(len(r.returns) > 1 for r in runs)
                 else math.nan,
             }
         )
-    table = pd.DataFrame(rows, columns=["env", "algo", "M", "n_seeds", "final_mean", "final_std", "oscillation_mean"])
+    columns = ["env", "algo", "M", "n_seeds", "final_mean", "final_std", "late_mean", "late_std", "oscillation_mean"]
+    table = pd.DataFrame(rows, columns=columns)
     return table.sort_values(["env", "M"], kind="stable").reset_index(drop=True)
 
 
@@ -554,18 +560,24 @@ def write_stability(
 
 
 def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.DataFrame, out: Path) -> list[Path]:
-    """``ablation_memory/<env>.png``: final return vs M (left) and learning curves per M (right)."""
+    """``ablation_memory/<env>.png``: final return and second-half mean return vs M (left), learning curves
+    per M (right; paper Fig. 3 right)."""
     import matplotlib.pyplot as plt
 
     paths = []
     for env, rows in table.groupby("env", sort=False):
         fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
-        left.errorbar(rows["M"], rows["final_mean"], yerr=rows["final_std"], marker="o", capsize=4)
+        left.errorbar(
+            rows["M"], rows["final_mean"], yerr=rows["final_std"], marker="o", capsize=4, label="final evaluation"
+        )
+        left.errorbar(rows["M"], rows["late_mean"], yerr=rows["late_std"], marker="s", capsize=4, linestyle="--",
+                      label="mean over the second half")  # fmt: skip
         if rows["M"].min() > 0 and rows["M"].max() / rows["M"].min() >= 20:
             left.set_xscale("log")
         left.set_xticks(rows["M"].tolist(), [str(m) for m in rows["M"]])
-        left.set(title=f"{env}: final return vs memory size", xlabel="M (Q-functions in the stack)",
-                 ylabel="final return (mean ± std)")  # fmt: skip
+        left.set(title=f"{env}: return vs memory size", xlabel="M (Q-functions in the stack)",
+                 ylabel="return (mean ± std over seeds)")  # fmt: skip
+        left.legend(fontsize="small")
         left.grid(alpha=0.3)
         labels = rows["algo"].tolist()
         colors = _colors(labels)
@@ -817,8 +829,9 @@ def _write_report_into(
     index += ["\n" + (out / "oscillation.md").read_text().replace("# Within", "## Within")]
     if not ablation.empty:
         ablation_md = _markdown(
-            ["env", "M", "final return (mean ± std)", "oscillation", "seeds"],
-            [[r.env, str(r.M), f"{_fmt(r.final_mean)} ± {_fmt(r.final_std)}", _fmt(r.oscillation_mean),
+            ["env", "M", "final return (mean ± std)", "mean return, second half", "oscillation", "seeds"],
+            [[r.env, str(r.M), f"{_fmt(r.final_mean)} ± {_fmt(r.final_std)}",
+              f"{_fmt(r.late_mean)} ± {_fmt(r.late_std)}", _fmt(r.oscillation_mean),
               str(r.n_seeds)] for r in ablation.itertuples()],
         )  # fmt: skip
         index += ["\n## Memory ablation (paper Fig. 3 right, Fig. 9)\n\n", ablation_md]

@@ -719,6 +719,9 @@ def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run:
     assert ablation.M.tolist() == [1, 50]
     assert ablation.final_mean.tolist() == pytest.approx([4.0, 9.0])
     assert ablation.final_std.tolist() == pytest.approx([1.0, 0.0])
+    # second half of the 300-step budget (evaluations at 200 and 300): M1 runs 2.5 and 3.5, M50 7
+    assert ablation.late_mean.tolist() == pytest.approx([3.0, 7.0])
+    assert ablation.late_std.tolist() == pytest.approx([0.5, 0.0])
     text = Path(written["report_md"]).read_text()
     assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
 
