@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import zipfile
 from concurrent.futures import Future
@@ -189,8 +190,11 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         # worker thread; recomputed when None (not saved)
         self._last_logits: th.Tensor | Future | None = None
         self._worker = Worker()  # overlap_acting / overlap_targets (staq_sb3.threads)
-        # Critic loss summed since the last log dump (a device tensor), and its number of terms
+        # Since the last log dump, as device tensors: the critic loss summed, the minibatch mean of
+        # Q(s, a) summed, the largest Q(s, a) of any minibatch; and the number of gradient steps
         self._loss_sum: th.Tensor | None = None
+        self._q_sum: th.Tensor | None = None
+        self._q_max: th.Tensor | None = None
         self._loss_count = 0
         if _init_setup_model:
             self._setup_model()
@@ -349,6 +353,8 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
 
         overlap = overlap_enabled(self.overlap_targets, self.device)
         loss_sum = th.zeros((), device=self.device)
+        q_sum = th.zeros((), device=self.device)
+        q_max = th.full((), -math.inf, device=self.device)
         prefetched: Future | None = None
         for step in range(gradient_steps):
             # Minibatches are drawn one after the other, on whichever thread: the same draws as sequentially
@@ -360,6 +366,8 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             q = self.q_net(data.observations).gather(1, data.actions.long())
             loss = F.mse_loss(q, y)
             loss_sum += loss.detach()
+            q_sum += q.detach().mean()
+            q_max = th.maximum(q_max, q.detach().max())
             self.policy.optimizer.zero_grad()
             loss.backward()
             if self.max_grad_norm is not None:
@@ -370,7 +378,11 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
                 self._update_targets()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         # Accumulated on the device: read back once per log dump, not once per step (no GPU sync)
-        self._loss_sum = loss_sum if self._loss_sum is None else self._loss_sum + loss_sum
+        if self._loss_sum is None or self._q_sum is None or self._q_max is None:
+            self._loss_sum, self._q_sum, self._q_max = loss_sum, q_sum, q_max
+        else:
+            self._loss_sum, self._q_sum = self._loss_sum + loss_sum, self._q_sum + q_sum
+            self._q_max = th.maximum(self._q_max, q_max)
         self._loss_count += gradient_steps
         if self.num_timesteps >= self._next_policy_update:
             self._policy_update()
@@ -447,10 +459,15 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 
     def dump_logs(self) -> None:
-        """SB3's ``dump_logs``, with ``train/loss`` the mean critic loss since the previous dump."""
+        """SB3's ``dump_logs``, with, since the previous dump: ``train/loss`` the mean critic loss,
+        ``train/q_mean`` the mean of ``Q(s, a)`` over the minibatches, ``train/q_max`` the largest ``Q(s, a)``
+        in any of them (an overestimating critic shows there first)."""
         if self._loss_sum is not None and self._loss_count > 0:
             self.logger.record("train/loss", float(self._loss_sum) / self._loss_count)
-            self._loss_sum, self._loss_count = None, 0
+            if self._q_sum is not None and self._q_max is not None:
+                self.logger.record("train/q_mean", float(self._q_sum) / self._loss_count)
+                self.logger.record("train/q_max", float(self._q_max))
+        self._loss_sum, self._q_sum, self._q_max, self._loss_count = None, None, None, 0
         super().dump_logs()
 
     def _setup_learn(
@@ -516,7 +533,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_worker", "_ent_schedule"]
-        excluded += ["_loss_sum", "_loss_count"]
+        excluded += ["_loss_sum", "_q_sum", "_q_max", "_loss_count"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -528,7 +545,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         if isinstance(path, (str, pathlib.Path)):
             _check_staq_save_file(path)
         model = super().load(path, env=env, **kwargs)
-        model._last_logits, model._loss_sum = None, None
+        model._last_logits, model._loss_sum, model._q_sum, model._q_max = None, None, None, None
         return model
 
 

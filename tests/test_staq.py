@@ -1,3 +1,4 @@
+import csv
 import threading
 
 import gymnasium as gym
@@ -171,6 +172,24 @@ def test_learning_pushes_one_network_per_iteration_and_logs(tmp_path):
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     for key in ["train/loss", "train/tau", "train/beta", "train/stack_size", "train/policy_entropy", "train/kl"]:
         assert key in header, key
+
+
+def test_logged_q_mean_and_q_max_are_those_of_the_critic_on_its_minibatches(tmp_path):
+    # a critic that answers 7 + 0.5 * a for every state, and that never moves (no optimizer steps): Q(s, a)
+    # of the replayed actions averages between 7 and 7.5 and is never above 7.5
+    model = StaQ("MlpPolicy", "CartPole-v1", seed=0, **FAST)
+    last = model.q_net.q_net[-1]
+    with th.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(th.tensor([7.0, 7.5]))
+    model.policy.optimizer.step = lambda *args, **kwargs: None
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(650, log_interval=1)
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    logged = [(float(r["train/q_mean"]), float(r["train/q_max"])) for r in rows if r.get("train/q_max")]
+    assert logged, "train/q_mean and train/q_max are logged"
+    for q_mean, q_max in logged:
+        assert 7.0 < q_mean < 7.5 and q_max == 7.5
 
 
 def test_same_seed_same_run():
