@@ -375,7 +375,7 @@ def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFra
         if m is None:
             continue
         finals = np.array([r.final for r in runs])
-        late = np.array([second_half(r).mean() if len(second_half(r)) else math.nan for r in runs])
+        late = np.array([half.mean() if len(half := second_half(r)) else math.nan for r in runs])
         rows.append(
             {
                 "env": env,
@@ -444,6 +444,10 @@ def results_markdown(table: pd.DataFrame) -> str:
     )
 
 
+OSCILLATION_HEADER = ["env", "algorithm", "oscillation, whole run", "oscillation, second half",
+                      "worst return, second half", "seeds"]  # fmt: skip
+
+
 def oscillation_markdown(table: pd.DataFrame) -> str:
     """The oscillation table as markdown."""
     rows = [
@@ -458,10 +462,6 @@ def oscillation_markdown(table: pd.DataFrame) -> str:
         "evaluations after half the budget, where most runs have learned), and the lowest return of that "
         "second half (a collapse shows there).\n\n" + _markdown(OSCILLATION_HEADER, rows)
     )
-
-
-OSCILLATION_HEADER = ["env", "algorithm", "oscillation, whole run", "oscillation, second half",
-                      "worst return, second half", "seeds"]  # fmt: skip
 
 
 def _colors(labels: Sequence[str]) -> dict[str, object]:

@@ -366,8 +366,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             q = self.q_net(data.observations).gather(1, data.actions.long())
             loss = F.mse_loss(q, y)
             loss_sum += loss.detach()
-            q_sum += q.detach().mean()
-            q_max = th.maximum(q_max, q.detach().max())
+            q_seen = q.detach()
+            q_sum += q_seen.mean()
+            q_max = th.maximum(q_max, q_seen.max())
             self.policy.optimizer.zero_grad()
             loss.backward()
             if self.max_grad_norm is not None:
@@ -378,11 +379,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
                 self._update_targets()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         # Accumulated on the device: read back once per log dump, not once per step (no GPU sync)
-        if self._loss_sum is None or self._q_sum is None or self._q_max is None:
-            self._loss_sum, self._q_sum, self._q_max = loss_sum, q_sum, q_max
-        else:
-            self._loss_sum, self._q_sum = self._loss_sum + loss_sum, self._q_sum + q_sum
-            self._q_max = th.maximum(self._q_max, q_max)
+        self._loss_sum = loss_sum if self._loss_sum is None else self._loss_sum + loss_sum
+        self._q_sum = q_sum if self._q_sum is None else self._q_sum + q_sum
+        self._q_max = q_max if self._q_max is None else th.maximum(self._q_max, q_max)
         self._loss_count += gradient_steps
         if self.num_timesteps >= self._next_policy_update:
             self._policy_update()
