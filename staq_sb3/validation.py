@@ -119,7 +119,11 @@ def boolean(*, optional: bool = False, note: str = "") -> Rule:
 def one_of(*options: str) -> Rule:
     def rule(name: str, value: Any) -> Any:
         if not isinstance(value, str) or value not in options:
-            raise invalid(name, value, f"expected one of {options}")
+            allowed = f"expected one of {options}"
+            if getattr(value, "__name__", None) in options:
+                # The RL-Zoo's --hyperparams eval()s each value: an unquoted `min` is the builtin.
+                allowed += f" (on the RL-Zoo command line, quote the string: {name}:\"'{value.__name__}'\")"
+            raise invalid(name, value, allowed)
         return value
 
     return rule

@@ -110,6 +110,12 @@ def test_bad_argument_raises_value_error_naming_argument_value_and_range(algo, n
     assert not isinstance(error.value, UnsupportedSpaceError)
 
 
+def test_an_unquoted_zoo_string_that_eval_made_a_builtin_is_refused_with_the_quoting_to_use():
+    # `--hyperparams target_agg:min` reaches StaQ as the builtin `min` (the zoo eval()s each value).
+    with pytest.raises(ValueError, match=re.escape("quote the string: target_agg:\"'min'\"")):
+        StaQ("MlpPolicy", "CartPole-v1", target_agg=min)
+
+
 def test_numpy_scalars_are_accepted_as_plain_python_values():
     model = StaQ(
         "MlpPolicy",
