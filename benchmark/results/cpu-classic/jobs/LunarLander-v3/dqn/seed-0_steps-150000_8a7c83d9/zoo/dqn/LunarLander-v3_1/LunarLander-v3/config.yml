@@ -1,0 +1,30 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 128
+  - - buffer_size
+    - 50000
+  - - env_wrapper
+    - - staq_sb3.envs.PaperTimeLimit:
+          max_episode_steps: 5000
+  - - exploration_final_eps
+    - 0.1
+  - - exploration_fraction
+    - 0.1
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[512, 512], activation_fn=nn.ReLU)
+  - - target_update_interval
+    - 100
+  - - train_freq
+    - 4

@@ -1,0 +1,28 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 64
+  - - clip_range
+    - 0.2
+  - - ent_coef
+    - 0.0
+  - - env_wrapper
+    - - staq_sb3.envs.PaperTimeLimit:
+          max_episode_steps: 5000
+  - - gae_lambda
+    - 0.95
+  - - gamma
+    - 0.99
+  - - learning_rate
+    - 0.0003
+  - - n_epochs
+    - 10
+  - - n_steps
+    - 1024
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[64, 64], activation_fn=nn.Tanh)
+  - - vf_coef
+    - 0.5
