@@ -52,13 +52,12 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.utils import get_device
 
 import staq_sb3  # noqa: F401  (registers DiscreteHopper-v4)
 from staq_sb3 import MinAtarCNN, StaQ, kernels
 from staq_sb3.policies import CnnPolicy, StaQPolicy
-from staq_sb3.stacked import QStack, StackedQNet
+from staq_sb3.stacked import QStack
 
 ENV_ID = "DiscreteHopper-v4"
 NET_ARCH = [256, 256]
@@ -116,17 +115,18 @@ def fill_stack(stack: QStack, q_net: th.nn.Module) -> None:
         stack.push(q_net, 1.0 / stack.capacity)
 
 
-def full_stack(memory_size: int, device: th.device) -> StackedQNet:
-    """A full stack of ``memory_size`` Hopper-sized networks (SB3's ``create_mlp``, as the critic's head)."""
-    stack = StackedQNet(OBS_DIM, N_ACTIONS, NET_ARCH, memory_size).to(device)
-    fill_stack(stack, th.nn.Sequential(*create_mlp(OBS_DIM, N_ACTIONS, NET_ARCH, th.nn.ReLU)).to(device))
-    return stack
+def full_stack(memory_size: int, device: th.device) -> QStack:
+    """A full stack of ``memory_size`` Hopper-sized critics (StaQ's ``MlpPolicy``: SB3's ``create_mlp`` head)."""
+    space, n_actions = spaces.Box(-1, 1, (OBS_DIM,)), spaces.Discrete(N_ACTIONS)
+    policy = StaQPolicy(space, n_actions, lambda _: 1e-4, memory_size=memory_size, net_arch=NET_ARCH).to(device)
+    fill_stack(policy.actor, policy.q_net)
+    return policy.actor
 
 
 # -- 1. acting forward vs the bandwidth floor ------------------------------------------------
 def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
     stack = full_stack(300, device)
-    n_bytes = sum(t.numel() * t.element_size() for name, t in stack.named_buffers() if name.startswith("weight"))
+    n_bytes = sum(t.numel() * t.element_size() for name, t in stack.named_buffers() if name.endswith("__weight"))
     buffer = th.randn(n_bytes // 4, device=device)
     sync = device_sync(device)
     results = []
@@ -366,7 +366,7 @@ def overlap_capacity(repeats: int, rounds: int = 3, memory_size: int = 300) -> l
 
     def grad() -> None:
         with th.no_grad():
-            policy.q_net_targets.q_values(batch)
+            policy.twin_targets(policy.preprocess(batch))
         loss = ((policy.q_net(batch).gather(1, actions) - targets) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
@@ -615,11 +615,11 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
             actor = policy.actor
 
             def forward(direct: bool) -> float:
-                actor.direct = direct  # the ConvMLPPlan path (default), or vmap of functional_call
+                actor.use("conv" if direct else "vmap")  # the conv evaluator (default), or vmap of functional_call
                 try:
                     return median_time(lambda: policy.logits(obs), n, sync)
                 finally:
-                    actor.direct = True
+                    actor.use("conv")
 
             with th.no_grad():
                 times = interleaved(

@@ -3,7 +3,7 @@
 from staq_sb3.envs import register_envs
 from staq_sb3.mdqn import MDQN
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
-from staq_sb3.stacked import QStack, StackedModule, StackedQNet
+from staq_sb3.stacked import QStack, TwinTargets
 from staq_sb3.staq import StaQ
 from staq_sb3.torch_layers import MinAtarCNN
 
@@ -21,8 +21,7 @@ __all__ = [
     "QStack",
     "StaQ",
     "StaQPolicy",
-    "StackedModule",
-    "StackedQNet",
+    "TwinTargets",
     "__version__",
     "register_envs",
 ]

@@ -7,7 +7,8 @@ The logits cache is one mixin (:class:`LogitsCache`) over SB3's two buffers: :cl
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import threading
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -21,7 +22,6 @@ from staq_sb3.epmd import PolicyUpdate, apply_to_logits
 
 Observations = th.Tensor | TensorDict
 QFunction = Callable[[Observations], th.Tensor]
-LazyLogits = Callable[[], th.Tensor]
 
 
 class LogitsReplayBufferSamples(NamedTuple):
@@ -52,13 +52,13 @@ class LogitsCache:
     """The logits cache of a replay buffer: ``next_logits`` ``(buffer_size, n_envs, n_actions)``, float32.
 
     ``next_logits[i, e]`` is ``xi(s')`` of the stored next observation under the *current* policy.
-    New rows get the logits the actor computed anyway (:meth:`store_next_logits`); at every policy
-    update :meth:`refresh_logits` applies the same EPMD step to all rows, exactly, with two network
-    evaluations per row whatever the memory size. The logits live on the buffer's device (a torch
-    tensor, unlike SB3's numpy arrays), so that on a GPU neither acting nor refreshing copies them to
-    the host. A row's logits may be given lazily (:meth:`store_next_logits` with a callable, e.g. the
-    result of a forward pass running concurrently with a gradient step): the buffer waits for them
-    only when that row is read.
+    New rows get the logits the actor computed anyway (:meth:`write_row`, or from the acting pipeline's
+    worker thread: :meth:`begin_row` marks the row, :meth:`finish_row` writes it, and a reader of that row
+    waits for it); at every policy update :meth:`refreshed_logits` applies the same EPMD step to all rows,
+    exactly, with two network evaluations per row whatever the memory size, into a new tensor that the
+    caller commits (an interrupted refresh leaves the cache as it was). The logits live on the buffer's
+    device (a torch tensor, unlike SB3's numpy arrays), so that on a GPU neither acting nor refreshing
+    copies them to the host.
 
     Mixed into an SB3 buffer (first in the bases): its ``__init__`` runs the buffer's, then makes the cache.
     """
@@ -101,54 +101,119 @@ class LogitsCache:
         )
         self.n_actions = int(action_space.n)
         self._next_logits = th.zeros((self.buffer_size, self.n_envs, self.n_actions), device=self.device)
-        self._pending: tuple[int, LazyLogits] | None = None  # (row, logits not computed yet)
+        self._init_row_state()
+
+    def _init_row_state(self) -> None:
+        self._writing: int | None = None  # a row whose logits another thread is computing
+        self._row_error: BaseException | None = None
+        self._row_ready = threading.Event()
+        self._row_ready.set()
+
+    # -- rows written by the acting pipeline ---------------------------------------------------------------
+    @property
+    def newest_row(self) -> int:
+        """The row of the transition added last."""
+        return (self.pos - 1) % self.buffer_size
+
+    def write_row(self, row: int, logits: th.Tensor) -> None:
+        """Set the logits of ``row`` ``(n_envs, n_actions)``."""
+        self.wait_for_rows()
+        self._next_logits[row] = th.as_tensor(logits, device=self.device)
+
+    def begin_row(self, row: int) -> None:
+        """``row``'s logits are being computed elsewhere: a read of that row waits for :meth:`finish_row`."""
+        self.wait_for_rows()
+        self._writing, self._row_error = row, None
+        self._row_ready.clear()
+
+    def finish_row(self, row: int, logits: th.Tensor) -> None:
+        """Write the logits of the row marked by :meth:`begin_row` (from any thread) and release its readers."""
+        self._next_logits[row] = logits
+        self._writing = None
+        self._row_ready.set()
+
+    def fail_row(self, row: int, error: BaseException) -> None:
+        """The logits of the marked row could not be computed: its readers raise ``error``."""
+        self._row_error = error
+        self._row_ready.set()
+
+    def wait_for_rows(self, rows: np.ndarray | None = None) -> None:
+        """Wait until the row being written (if any, and if among ``rows``; all rows by default) is written."""
+        row = self._writing
+        if row is None or (rows is not None and not np.any(rows == row)):
+            return
+        self._row_ready.wait()
+        if self._row_error is not None:
+            raise RuntimeError(f"the logits of replay row {row} could not be computed") from self._row_error
 
     @property
     def next_logits(self) -> th.Tensor:
         """``(buffer_size, n_envs, n_actions)``: ``xi(s')`` of every stored next state (current policy)."""
-        self.resolve_pending()
+        self.wait_for_rows()
         return self._next_logits
 
     @next_logits.setter
     def next_logits(self, value: th.Tensor) -> None:
-        self._pending = None
+        self.wait_for_rows()
         self._next_logits = value
 
-    def resolve_pending(self) -> None:
-        """Write the lazily given logits of the last row, waiting for them if needed."""
-        if self._pending is not None:
-            row, lazy = self._pending
-            self._pending = None
-            self._next_logits[row] = lazy()
-
     def __getstate__(self) -> dict[str, Any]:
-        self.resolve_pending()
+        self.wait_for_rows()
         state = self.__dict__.copy()
+        for key in ("_writing", "_row_error", "_row_ready"):
+            del state[key]
         state["_next_logits"] = self._next_logits.cpu()  # loadable without the device it was saved on
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._init_row_state()
 
     def size(self) -> int:
         return self.buffer_size if self.full else self.pos
 
-    def store_next_logits(self, next_logits: th.Tensor | np.ndarray | LazyLogits) -> None:
-        """Set the logits of the transition added last, ``(n_envs, n_actions)``, or a callable returning them."""
-        self.resolve_pending()
-        row = (self.pos - 1) % self.buffer_size
-        if callable(next_logits):
-            self._pending = (row, next_logits)
+    # -- sampling: the draws apart from the reads -------------------------------------------------------------
+    def draw(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """The (row, env) pairs of a minibatch, drawn as SB3's ``sample`` draws them (same calls, same order)."""
+        if self.optimize_memory_usage and self.full:
+            batch_inds = (np.random.randint(1, self.buffer_size, size=batch_size) + self.pos) % self.buffer_size
         else:
-            self._next_logits[row] = th.as_tensor(next_logits, device=self.device)
+            upper_bound = self.buffer_size if self.full else self.pos
+            batch_inds = np.random.randint(0, upper_bound, size=batch_size)
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        return batch_inds, env_indices
 
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> Any:
+        """SB3's ``sample``, with the cached logits of the drawn rows."""
+        return self.samples_at(*self.draw(batch_size), env=env)
+
+    def samples_at(self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None) -> Any:
+        """The transitions ``(batch_inds, env_indices)`` as SB3's ``_get_samples`` gives them, plus ``next_logits``."""
+        raise NotImplementedError
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> Any:
+        """SB3's ``_get_samples``: the env indices drawn here, as SB3 draws them."""
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        return self.samples_at(batch_inds, env_indices, env)
+
+    def _next_logits_of(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> th.Tensor:
+        """The cached logits of the sampled (row, env) pairs, waiting for a row being written that was drawn."""
+        self.wait_for_rows(batch_inds)
+        return self._next_logits[
+            th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
+        ]
+
+    # -- policy updates --------------------------------------------------------------------------------------
     @th.no_grad()
-    def refresh_logits(
+    def refreshed_logits(
         self,
         update: PolicyUpdate,
         q_new: QFunction,
         q_evicted: QFunction | None,
         env: VecNormalize | None = None,
         chunk_size: int = 8192,
-    ) -> None:
-        """Apply a policy update to every cached logit (SPEC Sec. 7).
+    ) -> th.Tensor:
+        """The cache after a policy update (SPEC Sec. 7), as a new tensor; the cache itself is not changed.
 
         :param update: the EPMD step being applied to the actor.
         :param q_new: maps a batch of observations (a tensor, or a dict of them) to the pushed network's Q-values.
@@ -156,14 +221,35 @@ class LogitsCache:
         :param env: the ``VecNormalize`` wrapper, if any.
         :param chunk_size: rows evaluated per forward pass.
         """
+        logits = self.next_logits.clone()
         n = self.size()
-        flat_logits = self.next_logits[:n].view(n * self.n_envs, self.n_actions)  # a view: updated in place
+        flat = logits[:n].view(n * self.n_envs, self.n_actions)  # a view: updated in place
+        for rows, obs in self._stored_next_observation_chunks(env, chunk_size):
+            q_old = q_evicted(obs) if update.evicts and q_evicted is not None else None
+            flat[rows] = apply_to_logits(flat[rows], update, q_new(obs), q_old)
+        return logits
+
+    @th.no_grad()
+    def recomputed_logits(
+        self, logits: QFunction, env: VecNormalize | None = None, chunk_size: int = 8192
+    ) -> th.Tensor:
+        """The cache computed anew with ``logits`` (the stack's forward pass) on every stored next state: the
+        paper's full recompute, ``size * n_envs * M`` network evaluations. A new tensor; the cache is not changed."""
+        out = th.zeros_like(self._next_logits)
+        n = self.size()
+        flat = out[:n].view(n * self.n_envs, self.n_actions)
+        for rows, obs in self._stored_next_observation_chunks(env, chunk_size):
+            flat[rows] = logits(obs)
+        return out
+
+    def _stored_next_observation_chunks(
+        self, env: VecNormalize | None, chunk_size: int
+    ) -> Iterator[tuple[slice, Observations]]:
+        n = self.size()
         next_obs = self.stored_next_observations()
         for start in range(0, n * self.n_envs, chunk_size):
-            rows = slice(start, start + chunk_size)
-            obs = self._observations_to_torch(self._normalize_obs(_take_rows(next_obs, rows), env))
-            q_old = q_evicted(obs) if update.evicts and q_evicted is not None else None
-            flat_logits[rows] = apply_to_logits(flat_logits[rows], update, q_new(obs), q_old)
+            rows = slice(start, min(start + chunk_size, n * self.n_envs))
+            yield rows, self._observations_to_torch(self._normalize_obs(_take_rows(next_obs, rows), env))
 
     def stored_next_observations(self) -> np.ndarray | dict[str, np.ndarray]:
         """Next observations of every stored transition, ``(size, n_envs, *obs_shape)`` (a dict of them for Dict spaces)."""
@@ -173,14 +259,6 @@ class LogitsCache:
         if isinstance(obs, Mapping):
             return {key: self.to_torch(value) for key, value in obs.items()}
         return self.to_torch(obs)
-
-    def _next_logits_of(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> th.Tensor:
-        """The cached logits of the sampled (row, env) pairs, waiting for a lazy row that was drawn."""
-        if self._pending is not None and np.any(batch_inds == self._pending[0]):
-            self.resolve_pending()  # the newest row was drawn: wait for its logits
-        return self._next_logits[
-            th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
-        ]
 
 
 def _take_rows(obs: np.ndarray | dict[str, np.ndarray], rows: slice) -> np.ndarray | dict[str, np.ndarray]:
@@ -206,9 +284,10 @@ class LogitsReplayBuffer(LogitsCache, ReplayBuffer):
             return self.observations[(np.arange(n) + 1) % self.buffer_size]
         return self.next_observations[:n]
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LogitsReplayBufferSamples:  # type: ignore[override]
-        # As SB3's ReplayBuffer._get_samples, with the same env indices for the logits
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def samples_at(
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
+    ) -> LogitsReplayBufferSamples:
+        # As SB3's ReplayBuffer._get_samples, with the drawn env indices, for the logits too
         if self.optimize_memory_usage:
             next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
         else:
@@ -236,9 +315,10 @@ class DictLogitsReplayBuffer(LogitsCache, DictReplayBuffer):
         n = self.size()
         return {key: obs[:n] for key, obs in self.next_observations.items()}
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DictLogitsReplayBufferSamples:  # type: ignore[override]
-        # As SB3's DictReplayBuffer._get_samples, with the same env indices for the logits
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def samples_at(
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
+    ) -> DictLogitsReplayBufferSamples:
+        # As SB3's DictReplayBuffer._get_samples, with the drawn env indices, for the logits too
         obs = self._normalize_obs({key: o[batch_inds, env_indices, :] for key, o in self.observations.items()}, env)
         next_obs = self._normalize_obs(
             {key: o[batch_inds, env_indices, :] for key, o in self.next_observations.items()}, env

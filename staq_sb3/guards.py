@@ -7,9 +7,18 @@
   in the replay buffer (so the networks, the buffer and the cached logits stay finite and the model can be
   saved); the first observation after a reset is checked when ``learn()`` starts;
 - ``predict`` refuses a non-finite observation (a ``ValueError``) instead of acting on it;
+- a finite reward that the critic would see as inf or NaN once scaled (``reward_scale * reward`` in float32)
+  raises the same kind of ``ValueError``, naming the reward, the scale and the step;
+- ``load`` checks that the file is a model of the class (a ``ValueError`` otherwise) and passes every keyword
+  override through the constructor's rules before anything is built (a ``memory_size`` other than the file's
+  is refused, naming both), then the loaded values of the class's own arguments;
 - ``load_replay_buffer`` loads the pickle into a local, compares its class, action count, observation
   shape and dtype and number of envs with the model's, and only then replaces the model's buffer: a refused
   buffer leaves the model's own untouched.
+
+What loading trusts: SB3's ``load`` unpickles (``cloudpickle``) the non-tensor parts of a model file (schedules,
+spaces, classes) and ``load_replay_buffer`` unpickles the whole buffer before any check can run; tensors are read
+with ``torch.load(weights_only=True)``. Load only files you trust, as with SB3 itself.
 
 The per-step check is a few ``np.isfinite`` calls on arrays of ``n_envs`` rows (its cost beside a
 ``learn()`` step is a row of ``python -m benchmark.throughput --only checks``). SB3's ``VecCheckNan`` wrapper
@@ -18,19 +27,93 @@ checks actions as well, and tells where a NaN came from; it does not see final o
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import json
 import pathlib
-from typing import Any
+import zipfile
+from collections.abc import Iterator
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.preprocessing import get_obs_shape
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+from torch import nn
 
-from staq_sb3.validation import invalid
+from staq_sb3.validation import OFF_POLICY_ARGUMENTS, Rule, invalid
+
+SelfGuarded = TypeVar("SelfGuarded", bound="DataGuards")
+
+ObservationStatistics = None | Literal["live"] | tuple[Any, ...]
+"""What a ``VecNormalize`` wrapper's observations depend on: None (no observation normalisation), ``"live"``
+(statistics updated at every step: ``training=True``), or a snapshot of the frozen statistics."""
+
+
+def observation_statistics(env: VecNormalize | None) -> ObservationStatistics:
+    """The observation statistics ``env`` normalises with (see :data:`ObservationStatistics`); compared with
+    ``==`` to tell whether logits computed under them are still those of now."""
+    if env is None or not env.norm_obs:
+        return None
+    if env.training:
+        return "live"
+    rms = env.obs_rms if isinstance(env.obs_rms, dict) else {"": env.obs_rms}
+
+    def frozen(r: RunningMeanStd) -> tuple[Any, ...]:
+        return (np.asarray(r.mean).tobytes(), np.asarray(r.var).tobytes(), float(r.count))
+
+    keys = tuple(getattr(env, "norm_obs_keys", None) or ())
+    return (keys, float(env.clip_obs), float(env.epsilon), tuple((k, frozen(r)) for k, r in sorted(rms.items())))
+
+
+def check_optimizer_state(optimizer: th.optim.Optimizer, state: dict[str, Any]) -> None:
+    """Refuse (``ValueError``) an optimizer state of other parameter groups, before anything is written."""
+    groups, saved = optimizer.param_groups, state.get("param_groups", [])
+    sizes, saved_sizes = [len(g["params"]) for g in groups], [len(g["params"]) for g in saved]
+    if sizes != saved_sizes:
+        raise ValueError(
+            f"the optimizer state does not fit this model: parameter groups of {saved_sizes} tensors, "
+            f"this model's have {sizes}"
+        )
+
+
+@contextlib.contextmanager
+def restored_on_error(*objects: nn.Module | th.optim.Optimizer) -> Iterator[None]:
+    """If the block raises (any exception, KeyboardInterrupt included), every object's state dict is put back."""
+    saved = [copy.deepcopy(o.state_dict()) for o in objects]
+    try:
+        yield
+    except BaseException:
+        for o, state in zip(objects, saved, strict=True):
+            o.load_state_dict(state)
+        raise
+
+
+def saved_data(path: str | pathlib.Path, algorithm: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The ``data`` of an SB3 save file (the JSON part), after checking that it is a model of ``algorithm``.
+
+    :raises FileNotFoundError: nothing at ``path`` (nor at ``path.zip``).
+    :raises ValueError: not an SB3 save file, or one without ``keys`` (another algorithm's).
+    """
+    path = pathlib.Path(path)
+    if not path.exists() and path.with_suffix(".zip").exists():
+        path = path.with_suffix(".zip")
+    if not path.exists():
+        raise FileNotFoundError(f"no {algorithm} model at {path}")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not a {algorithm} model (not an SB3 save file: {error})") from error
+    missing = [key for key in keys if key not in data]
+    if missing:
+        raise ValueError(f"{path} is an SB3 save file but not a {algorithm} model (missing {missing})")
+    return data
 
 
 def first_non_finite(name: str, value: Any) -> tuple[str, tuple[int, ...], Any] | None:
@@ -66,6 +149,10 @@ class DataGuards:
 
     _replay_buffer_base: type[ReplayBuffer] = ReplayBuffer
     """What ``load_replay_buffer`` requires when the model has no ``replay_buffer_class`` yet."""
+    _rules: ClassVar[dict[str, Rule]] = {}
+    """The constructor's rules (:mod:`staq_sb3.validation`), for ``load``'s keyword overrides."""
+    _save_keys: tuple[str, ...] = ()
+    """Keys that a save file of this class holds (``load`` refuses a file without them)."""
     # set by OffPolicyAlgorithm
     num_timesteps: int
     n_envs: int
@@ -86,11 +173,37 @@ class DataGuards:
         if vec_normalize is not None:  # the buffer stores the unnormalised values
             new_obs, reward = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
         self._refuse_non_finite("reward", "reward", reward, None)
+        self._refuse_scaled_overflow(reward, vec_normalize)
         self._refuse_non_finite("observation", "observation", new_obs, None)
         for i in np.flatnonzero(dones):
             final = infos[i].get("terminal_observation")
             if final is not None:
                 self._refuse_non_finite("final observation", f'infos[{i}]["terminal_observation"]', final, int(i))
+
+    @property
+    def _reward_scale(self) -> float:
+        """What the critic multiplies rewards by (StaQ's ``reward_scale``; 1 here)."""
+        return 1.0
+
+    def _refuse_scaled_overflow(self, reward: np.ndarray, vec_normalize: VecNormalize | None) -> None:
+        """A finite reward the critic would see as inf or NaN: ``reward_scale * reward`` in float32 (the buffer's dtype),
+        after VecNormalize's reward normalisation where it applies."""
+        seen = np.asarray(reward, dtype=np.float32)
+        if vec_normalize is not None and vec_normalize.norm_reward:
+            seen = np.asarray(vec_normalize.normalize_reward(seen), dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            scaled = seen * np.float32(self._reward_scale)
+        bad = np.flatnonzero(~np.isfinite(scaled))
+        if bad.size:
+            i = int(bad[0])
+            raise invalid(
+                f"reward[{i}]",
+                float(np.asarray(reward).reshape(-1)[i]),
+                f"reward_scale={self._reward_scale:g} times it is {float(scaled.reshape(-1)[i])} in float32, what the "
+                f"critic would learn from; env index {i}, step {self.num_timesteps} (num_timesteps). Nothing of this "
+                "step entered the replay buffer or the networks: the model can be saved (scale the rewards down, "
+                "or lower reward_scale)",
+            )
 
     def _refuse_non_finite(self, what: str, name: str, value: Any, env_index: int | None, when: str = "") -> None:
         found = first_non_finite(name, value)
@@ -138,6 +251,34 @@ class DataGuards:
         """SB3's ``predict``; a NaN or inf in ``observation`` raises a ``ValueError``."""
         check_observation(observation)
         return super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+
+    # -- loading -----------------------------------------------------------------------------------------
+    @classmethod
+    def load(cls: type[SelfGuarded], path: str | pathlib.Path | Any, env: Any = None, **kwargs: Any) -> SelfGuarded:  # type: ignore[override]
+        """SB3's ``load``, after checking the file (a model of this class: ``ValueError`` otherwise) and every keyword
+        override with the constructor's rules; then the loaded values of the class's own arguments are checked.
+
+        :raises ValueError: not a model of this class, an override its rule refuses, or a ``memory_size``
+            other than the file's (a stack holds exactly its memory size; load the model as saved).
+        """
+        name = cls.__name__
+        data = saved_data(path, name, cls._save_keys) if isinstance(path, (str, pathlib.Path)) else None
+        for key, value in list(kwargs.items()):
+            if key in cls._rules:
+                kwargs[key] = cls._rules[key](key, value)
+        if data is not None and "memory_size" in kwargs and "memory_size" in data:
+            if kwargs["memory_size"] != data["memory_size"]:
+                raise invalid(
+                    "memory_size",
+                    kwargs["memory_size"],
+                    f"the file's model has memory_size={data['memory_size']} (its stack holds exactly that many "
+                    f"slots): load it as saved, without memory_size",
+                )
+        model = super().load(path, env=env, **kwargs)  # type: ignore[misc]
+        for key in set(cls._rules) - set(OFF_POLICY_ARGUMENTS):
+            if key in model.__dict__:
+                cls._rules[key](key, model.__dict__[key])
+        return model
 
     # -- replay buffers ----------------------------------------------------------------------------
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:

@@ -180,6 +180,9 @@ class MDQN(DataGuards, DQN):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
+    _rules = MDQN_ARGUMENTS
+    _save_keys = ("temperature", "alpha", "l0")
+
     @validated(MDQN_ARGUMENTS)
     def __init__(
         self,

@@ -1,20 +1,22 @@
 """StaQ's policies: a stacked Q-network actor and a Q-network critic with twin hard-updated targets.
 
-As SB3's DQN: ``MlpPolicy``, ``CnnPolicy`` and ``MultiInputPolicy`` are one class that builds every
-network with :meth:`StaQPolicy.make_q_net` (SB3's ``QNetwork``: a features extractor and an MLP head),
-the subclasses only change the default features extractor.
+As SB3's DQN: ``MlpPolicy``, ``CnnPolicy`` and ``MultiInputPolicy`` are one class that builds its critic
+with :meth:`StaQPolicy.make_q_net` (SB3's ``QNetwork``: a features extractor and an MLP head); the
+subclasses only change the default features extractor. The stacks (actor and targets) are built from the
+critic itself and hold copies of the whole of it, extractor included (:mod:`staq_sb3.stacked`).
 """
 
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import (
     BaseFeaturesExtractor,
     CombinedExtractor,
@@ -25,16 +27,14 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
-from staq_sb3.stacked import QStack, StackedModule, StackInput, is_plain_mlp, make_stack
-from staq_sb3.torch_layers import MinAtarCNN
+from staq_sb3.stacked import STACK_DTYPES, QStack, StackInput, TwinTargets
+from staq_sb3.torch_layers import MinAtarCNN, is_minatar_grid
 
 
 class PreprocessedQNet(nn.Module):
-    """A ``QNetwork``'s features extractor and head, applied to observations SB3 has already preprocessed.
-
-    The template of a whole-network stack: its parameter and buffer names are the ``QNetwork``'s own
-    (``features_extractor.*``, ``q_net.*``), so the critic is pushed as it is.
-    """
+    """A ``QNetwork``'s features extractor and head, applied to observations SB3 has already preprocessed:
+    the template of the stacks. Its parameter and buffer names are the ``QNetwork``'s own
+    (``features_extractor.*``, ``q_net.*``), so the critic is pushed as it is."""
 
     def __init__(self, q_net: QNetwork) -> None:
         super().__init__()
@@ -50,22 +50,19 @@ class StaQPolicy(BasePolicy):
 
     - ``q_net``: the online critic, SB3's DQN ``QNetwork`` (features extractor + MLP head) built by
       :meth:`make_q_net`, last layer zero-initialised so the first critic outputs exactly 0.
-    - ``actor``: a stack (:mod:`staq_sb3.stacked`) of up to ``memory_size`` frozen critics;
-      ``pi(a|s) = softmax(xi(s))_a`` with ``xi = actor(features(s))``.
-    - ``q_net_targets``: the two target networks, hard-updated: a stack of capacity 2 whose ring holds
-      the two most recent snapshots of ``q_net`` (a push is "the older takes the newer's weights, the
-      newer takes the online ones"), evaluated together in one batched pass.
+    - ``actor``: a :class:`~staq_sb3.stacked.QStack` of up to ``memory_size`` frozen copies of the critic;
+      ``pi(a|s) = softmax(xi(s))_a`` with ``xi = actor(preprocess(obs))``.
+    - ``twin_targets``: the critic's two target networks (:class:`~staq_sb3.stacked.TwinTargets`), hard-updated.
 
-    The stacks' layout follows the critic: with a parameter-free features extractor (``FlattenExtractor``,
-    or ``CombinedExtractor`` of vector spaces) and a plain MLP head, they store only the MLPs, on the
-    extracted features (the native acting kernel's layout); otherwise (``NatureCNN``, ``MinAtarCNN``,
-    any extractor with parameters or buffers) they store whole networks and take the preprocessed
-    observations. Either way ``features(obs)`` is what the stacks take.
+    Both stacks take preprocessed observations (:meth:`preprocess`: SB3's ``preprocess_obs``) and run every
+    stored network in eval mode, whatever the policy's mode.
 
     :param observation_space: observation space.
     :param action_space: action space (Discrete).
     :param lr_schedule: learning rate schedule of the critic's optimizer.
-    :param memory_size: ``M``, the stack's capacity (set by :class:`~staq_sb3.staq.StaQ`).
+    :param memory_size: ``M``, the actor's capacity (set by :class:`~staq_sb3.staq.StaQ`).
+    :param stack_dtype: ``"float32"``, ``"float16"`` or ``"bfloat16"``: what the actor's stored networks are kept
+        in (set by :class:`~staq_sb3.staq.StaQ`); the critic and its targets are float32.
     :param net_arch: hidden layers of the critic's head (and of every stacked network); default
         ``[256, 256]`` (the paper's), ``[]`` after ``NatureCNN`` or ``MinAtarCNN`` (as SB3's DQN after
         ``NatureCNN``: the extractor ends with the hidden layer).
@@ -80,7 +77,7 @@ class StaQPolicy(BasePolicy):
     action_space: spaces.Discrete
     q_net: QNetwork
     actor: QStack
-    q_net_targets: QStack
+    twin_targets: TwinTargets
 
     def __init__(
         self,
@@ -88,6 +85,7 @@ class StaQPolicy(BasePolicy):
         action_space: spaces.Discrete,
         lr_schedule: Schedule,
         memory_size: int = 300,
+        stack_dtype: str = "float32",
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
@@ -103,6 +101,8 @@ class StaQPolicy(BasePolicy):
                 f"observation_space={observation_space} is invalid for MlpPolicy (FlattenExtractor): "
                 "use MultiInputPolicy (SB3's CombinedExtractor) for a Dict observation space"
             )
+        if stack_dtype not in STACK_DTYPES:
+            raise ValueError(f"stack_dtype={stack_dtype!r} is invalid: expected one of {tuple(STACK_DTYPES)}")
         super().__init__(
             observation_space,
             action_space,
@@ -117,6 +117,7 @@ class StaQPolicy(BasePolicy):
         self.net_arch = list(net_arch)
         self.activation_fn = activation_fn
         self.memory_size = memory_size
+        self.stack_dtype = stack_dtype
         self.n_actions = int(action_space.n)
         self.net_args = {
             "observation_space": self.observation_space,
@@ -132,19 +133,6 @@ class StaQPolicy(BasePolicy):
         net_args = self._update_features_extractor(self.net_args, features_extractor=None)
         return QNetwork(**net_args).to(self.device)
 
-    @property
-    def stores_mlps(self) -> bool:
-        """True: the stacks hold the critic's MLP head only, on features of a parameter-free extractor."""
-        extractor = self.q_net.features_extractor
-        has_state = any(True for _ in extractor.parameters()) or any(True for _ in extractor.buffers())
-        return not has_state and is_plain_mlp(self.q_net.q_net) is not None
-
-    def make_stack(self, capacity: int) -> QStack:
-        """An empty stack of ``capacity`` copies of the critic, in the layout :attr:`stores_mlps` says."""
-        if self.stores_mlps:
-            return make_stack(self.q_net.q_net, self.n_actions, capacity).to(self.device)
-        return StackedModule(PreprocessedQNet(self.q_net), self.n_actions, capacity).to(self.device)
-
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
         self._check_features_extractor()
@@ -152,10 +140,11 @@ class StaQPolicy(BasePolicy):
         last = self.q_net.q_net[-1]
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
-        self.q_net_targets = self.make_stack(2)
+        template = PreprocessedQNet(self.q_net)
+        self.twin_targets = TwinTargets(template, self.n_actions).to(self.device)
         for _ in range(2):
-            self.q_net_targets.push(self.q_net)
-        self.actor = self.make_stack(self.memory_size)
+            self.twin_targets.update(self.q_net)
+        self.actor = QStack(template, self.n_actions, self.memory_size, self.stack_dtype).to(self.device)
         self.optimizer = self.optimizer_class(self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     @th.no_grad()
@@ -183,28 +172,66 @@ class StaQPolicy(BasePolicy):
         finally:
             extractor.train(was_training)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
-        # The stacks' checks run before any child (the critic first) is loaded: a refused file changes nothing
-        self.actor.check_state_dict(state_dict, prefix + "actor.")
-        self.q_net_targets.check_state_dict(state_dict, prefix + "q_net_targets.")
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    # -- state dicts: a refused file changes nothing -----------------------------------------------------
+    def converted_state_dict(self, state_dict: Mapping[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """``state_dict`` in the current layout: the stacks' old layouts converted (layouts 2 and 3), the
+        targets' old name ``q_net_targets.*`` (before 0.2.0) renamed ``twin_targets.*``."""
+        old = "q_net_targets."
+        out = {("twin_targets." + k[len(old) :] if k.startswith(old) else k): v for k, v in state_dict.items()}
+        out = self.actor.converted_state_dict(out, "actor.")
+        return self.twin_targets.converted_state_dict(out, "twin_targets.")
 
-    def features(self, obs: PyTorchObs) -> StackInput:
-        """What the stacks take: the extracted features ``(batch, features_dim)`` when they store MLPs, else
-        the preprocessed observations (SB3's ``preprocess_obs``: images / 255, one-hot, a dict for Dict spaces)."""
-        if isinstance(self.actor, StackedModule):
-            return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
-        features = self.q_net.extract_features(obs, self.q_net.features_extractor)
-        if features.shape[1:] != (self.q_net.features_dim,):
+    def check_state_dict(self, state_dict: Mapping[str, th.Tensor], strict: bool = True) -> dict[str, th.Tensor]:
+        """Everything ``load_state_dict`` checks, before anything is written; returns the dict in the current layout.
+
+        :raises ValueError: a stack's layout, memory size, ``count`` / ``pos`` or shapes do not fit, a tensor has
+            another shape than this policy's, or (``strict``) keys are missing or unexpected.
+        """
+        old = "q_net_targets."
+        renamed = {("twin_targets." + k[len(old) :] if k.startswith(old) else k): v for k, v in state_dict.items()}
+        self.actor.check_state_dict(renamed, "actor.")
+        self.twin_targets.check_state_dict(renamed, "twin_targets.")
+        converted = self.converted_state_dict(state_dict)
+        own = self.state_dict()
+        if strict and converted.keys() != own.keys():
+            missing, extra = sorted(own.keys() - converted.keys()), sorted(converted.keys() - own.keys())
             raise ValueError(
-                f"features_extractor_class={type(self.q_net.features_extractor).__name__} is invalid: it returned "
-                f"shape {tuple(features.shape)}, expected (batch, features_dim={self.q_net.features_dim})"
+                f"the policy's parameters do not fit this model: missing {missing[:8]}, unexpected {extra[:8]}"
+                " (a model of another architecture, net_arch or policy)"
             )
-        return features
+        shapes = [
+            f"{k} {tuple(v.shape)} (this model's: {tuple(own[k].shape)})"
+            for k, v in converted.items()
+            if k in own and tuple(v.shape) != tuple(own[k].shape)
+        ]
+        if shapes:
+            raise ValueError(
+                f"the policy's parameters do not fit this model: {'; '.join(shapes[:8])} (another net_arch or policy)"
+            )
+        return converted
+
+    def _load_from_state_dict(  # type: ignore[no-untyped-def]
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ) -> None:
+        # Everything is checked before any child (the critic first) is loaded, and old layouts are converted
+        # in the dict the children are loaded from: a refused file changes nothing
+        local = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+        converted = self.check_state_dict(local, strict)
+        for key in [k for k in state_dict if k.startswith(prefix)]:
+            del state_dict[key]
+        state_dict.update({prefix + k: v for k, v in converted.items()})
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+    # -- the policy --------------------------------------------------------------------------------------
+    def preprocess(self, obs: PyTorchObs) -> StackInput:
+        """What the stacks take: SB3's ``preprocess_obs`` (images / 255, one-hot, a dict for Dict spaces)."""
+        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
 
     def logits(self, obs: PyTorchObs) -> th.Tensor:
         """``xi(s)``, shape ``(batch, n_actions)``."""
-        return self.actor(self.features(obs))
+        return self.actor(self.preprocess(obs))
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
@@ -223,6 +250,7 @@ class StaQPolicy(BasePolicy):
                 net_arch=self.net_arch,
                 activation_fn=self.activation_fn,
                 memory_size=self.memory_size,
+                stack_dtype=self.stack_dtype,
                 lr_schedule=self._dummy_schedule,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
@@ -232,11 +260,6 @@ class StaQPolicy(BasePolicy):
         )
         return data
 
-    def set_training_mode(self, mode: bool) -> None:
-        """Train or eval mode of the online critic (BatchNorm, Dropout); stored networks are always in eval mode."""
-        self.q_net.set_training_mode(mode)
-        self.training = mode
-
 
 MlpPolicy = StaQPolicy
 
@@ -244,18 +267,16 @@ MlpPolicy = StaQPolicy
 def default_cnn_extractor(
     observation_space: spaces.Space, normalize_images: bool = True
 ) -> type[BaseFeaturesExtractor]:
-    """``NatureCNN`` for images (SB3's ``CnnPolicy``), ``MinAtarCNN`` for other 3-D grids such as MinAtar's
-    ``(10, 10, C)`` in {0, 1}, which are not images in SB3's sense and too small for ``NatureCNN``."""
-    if is_image_space(observation_space, check_channels=False, normalized_image=not normalize_images):
-        return NatureCNN
-    if isinstance(observation_space, spaces.Box) and len(observation_space.shape) == 3:
-        return MinAtarCNN
-    return NatureCNN  # which refuses the space with SB3's message
+    """``MinAtarCNN`` for MinAtar's grids (:func:`~staq_sb3.torch_layers.is_minatar_grid`: ``(10, 10, C)`` in
+    {0, 1}, boolean or uint8, too small for ``NatureCNN``); ``NatureCNN`` (SB3's ``CnnPolicy``) for everything
+    else, whose own checks refuse a space that is not an image, with SB3's message (a normalised float image
+    needs ``normalize_images=False``)."""
+    return MinAtarCNN if is_minatar_grid(observation_space) else NatureCNN
 
 
 class CnnPolicy(StaQPolicy):
     """StaQ policy for image observations: ``NatureCNN`` as SB3's DQN ``CnnPolicy`` (``MinAtarCNN`` for
-    MinAtar-like grids, see :func:`default_cnn_extractor`); every other argument as :class:`StaQPolicy`."""
+    MinAtar's grids, see :func:`default_cnn_extractor`); every other argument as :class:`StaQPolicy`."""
 
     def __init__(
         self,
@@ -263,6 +284,7 @@ class CnnPolicy(StaQPolicy):
         action_space: spaces.Discrete,
         lr_schedule: Schedule,
         memory_size: int = 300,
+        stack_dtype: str = "float32",
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
@@ -278,6 +300,7 @@ class CnnPolicy(StaQPolicy):
             action_space,
             lr_schedule,
             memory_size,
+            stack_dtype,
             net_arch,
             activation_fn,
             features_extractor_class,
@@ -297,6 +320,7 @@ class MultiInputPolicy(StaQPolicy):
         action_space: spaces.Discrete,
         lr_schedule: Schedule,
         memory_size: int = 300,
+        stack_dtype: str = "float32",
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
@@ -310,6 +334,7 @@ class MultiInputPolicy(StaQPolicy):
             action_space,
             lr_schedule,
             memory_size,
+            stack_dtype,
             net_arch,
             activation_fn,
             features_extractor_class,

@@ -1,12 +1,10 @@
-"""StaQ: finite-memory entropy-regularised policy mirror descent with a stack of Q-networks."""
+"""StaQ: finite-memory entropy-regularised policy mirror descent with a stack of Q-networks (paper Alg. 1)."""
 
 from __future__ import annotations
 
-import json
-import math
 import pathlib
-import zipfile
-from concurrent.futures import Future
+import time
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -16,19 +14,66 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
 from staq_sb3.envs import check_atari_available
-from staq_sb3.epmd import entropy_weight, mirror_descent_coefficients, policy_update
-from staq_sb3.guards import DataGuards, check_observation
+from staq_sb3.epmd import entropy_weight
+from staq_sb3.guards import (
+    DataGuards,
+    ObservationStatistics,
+    check_observation,
+    check_optimizer_state,
+    observation_statistics,
+    restored_on_error,
+)
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
-from staq_sb3.stacked import QStack
-from staq_sb3.threads import Worker, overlap_enabled, threads_beside_worker
+from staq_sb3.stacked import QStack, TwinTargets
+from staq_sb3.threads import (
+    ActingPipeline,
+    deferred_interrupts,
+    overlap_enabled,
+    stack_observations,
+    threads_beside_worker,
+)
 from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
+
+TARGET_AGGREGATES = {"mean": lambda q: q.mean(dim=0), "min": lambda q: q.min(dim=0).values}
+"""How the TD target combines the two target networks' Q-values ``(2, batch, n_actions)`` (SPEC Sec. 5)."""
+
+
+def sample_actions(probs: th.Tensor, u: th.Tensor) -> th.Tensor:
+    """One action per row of ``probs`` ``(batch, n)`` by the inverse CDF of uniforms ``u`` ``(batch, 1)``: ``(batch, 1)``."""
+    return (probs.cumsum(dim=1) < u).sum(dim=1, keepdim=True).clamp_(max=probs.shape[1] - 1)
+
+
+class CriticLog:
+    """The critic's loss and ``Q(s, a)`` since the last log dump, accumulated on the device (one read per dump)."""
+
+    def __init__(self) -> None:
+        self.loss: th.Tensor | None = None
+        self.q_sum: th.Tensor | None = None
+        self.q_max: th.Tensor | None = None
+        self.steps = 0
+
+    def add(self, loss: th.Tensor, q: th.Tensor) -> None:
+        loss, q = loss.detach(), q.detach()
+        self.loss = loss if self.loss is None else self.loss + loss
+        self.q_sum = q.mean() if self.q_sum is None else self.q_sum + q.mean()
+        self.q_max = q.max() if self.q_max is None else th.maximum(self.q_max, q.max())
+        self.steps += 1
+
+    def record(self, logger: Any) -> None:
+        """``train/loss`` (mean), ``train/q_mean`` (mean of the minibatch means), ``train/q_max``; then reset."""
+        if self.steps > 0 and self.loss is not None and self.q_sum is not None and self.q_max is not None:
+            logger.record("train/loss", float(self.loss) / self.steps)
+            logger.record("train/q_mean", float(self.q_sum) / self.steps)
+            logger.record("train/q_max", float(self.q_max))
+        self.__init__()  # type: ignore[misc]
 
 
 class StaQ(DataGuards, OffPolicyAlgorithm):
@@ -50,7 +95,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     :param batch_size: minibatch size of each gradient step.
     :param gamma: discount factor.
     :param train_freq: update the critic every ``train_freq`` steps (or ``(n, "episode")``).
-    :param gradient_steps: gradient steps per rollout (``-1``: as many as environment steps).
+    :param gradient_steps: gradient steps per rollout (``-1``: as many as environment steps; 0: none).
     :param memory_size: ``M``, the number of Q-networks kept in the policy (>= 1; 1 removes the KL term).
     :param policy_update_interval: environment steps per iteration (one policy update each).
     :param kl_weight: ``eta``, the KL-divergence weight (>= 0).
@@ -67,14 +112,17 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         False: ``alpha`` (vanilla finite-memory EPMD, Eq. 9).
     :param target_estimate: ``"sample"`` (one ``a' ~ pi``, as the paper) or ``"expected"`` (exact
         expectation over actions) for the soft value of the next state.
+    :param stack_dtype: ``"float32"`` (default), ``"float16"`` or ``"bfloat16"``: what the policy's stored
+        networks are kept in (rounded once at their push, evaluated in float32); the critic, its targets and
+        the cached logits stay float32.
     :param max_grad_norm: gradient-norm clipping of the critic (``None``: no clipping, as the paper).
     :param overlap_acting: compute the stack's logits of each new observation on a worker thread while
         the critic takes its gradient step (the results are identical; a replay row whose logits are
         not ready is waited for). ``None``: on when the device is the CPU and there are >= 2 cores.
-    :param overlap_targets: when a ``train()`` call takes several gradient steps, draw the next
+    :param overlap_targets: when a ``train()`` call takes several gradient steps, gather the next
         minibatch and compute its TD target (target networks and cached logits only, not the online
         critic) on the worker thread while the critic takes the current step, whenever the worker is
-        idle. The same draws happen in the same order, so the results are identical. No prefetch
+        idle. The randomness is drawn in one order either way, so the results are identical. No prefetch
         crosses a target update. ``None``: as ``overlap_acting``.
     :param replay_buffer_class: a subclass of :class:`~staq_sb3.buffers.LogitsReplayBuffer` (default).
     :param replay_buffer_kwargs: keyword arguments of the replay buffer.
@@ -96,7 +144,10 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     policy: StaQPolicy
     replay_buffer: LogitsReplayBuffer | DictLogitsReplayBuffer
     actor: QStack
+    twin_targets: TwinTargets
     _replay_buffer_base = LogitsCache
+    _rules = STAQ_ARGUMENTS
+    _save_keys = ("memory_size", "policy_update_interval", "kl_weight")
 
     @validated(STAQ_ARGUMENTS, staq_relations)
     def __init__(
@@ -123,6 +174,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         target_update_interval: int = 200,
         weight_correction: bool = True,
         target_estimate: str = "sample",
+        stack_dtype: str = "float32",
         max_grad_norm: float | None = None,
         overlap_acting: bool | None = None,
         overlap_targets: bool | None = None,
@@ -177,29 +229,26 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         self.target_update_interval = target_update_interval
         self.weight_correction = weight_correction
         self.target_estimate = target_estimate
+        self.stack_dtype = stack_dtype
         self.max_grad_norm = max_grad_norm
         self.overlap_acting = overlap_acting
         self.overlap_targets = overlap_targets
-        # Iteration bookkeeping (saved with the model)
+        # Iterations (saved with the model): iteration k runs from _iteration_start to _next_policy_update;
+        # iteration 0 ends policy_update_interval steps after learning starts (as many gradient steps as any other)
         self._n_policy_updates = 0
-        # Iteration k runs from _iteration_start to _next_policy_update; iteration 0 ends
-        # policy_update_interval steps after learning starts (as many gradient steps as any other)
         self._iteration_start = 0
         self._next_policy_update = learning_starts + policy_update_interval
-        # Logits of self._last_obs under the current policy, possibly still being computed by the
-        # worker thread; recomputed when None (not saved)
-        self._last_logits: th.Tensor | Future | None = None
-        self._worker = Worker()  # overlap_acting / overlap_targets (staq_sb3.threads)
-        # Since the last log dump, as device tensors: the critic loss summed, the minibatch mean of
-        # Q(s, a) summed, the largest Q(s, a) of any minibatch; and the number of gradient steps
-        self._loss_sum: th.Tensor | None = None
-        self._q_sum: th.Tensor | None = None
-        self._q_max: th.Tensor | None = None
-        self._loss_count = 0
+        self._cache_statistics: ObservationStatistics = None  # what the cached logits were computed under
+        self._acting = ActingPipeline()  # the worker thread and what it computes (not saved)
+        self._critic_log = CriticLog()  # since the last log dump (not saved)
         if _init_setup_model:
             self._setup_model()
 
-    # -- setup -------------------------------------------------------------------------------
+    # -- setup -------------------------------------------------------------------------------------------
+    @property
+    def _reward_scale(self) -> float:
+        return self.reward_scale
+
     def _setup_model(self) -> None:
         check_discrete_action_space("StaQ", self.action_space, min_actions=2)
         # SB3's choice of buffer (Dict observations: DictReplayBuffer), with the logits cache
@@ -211,59 +260,52 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
                 f"replay_buffer_class={self.replay_buffer_class} is invalid: expected a subclass of "
                 f"{buffer_class.__name__} for this observation space (it stores next-state logits)"
             )
-        self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size}
+        self.policy_kwargs = {**self.policy_kwargs, "memory_size": self.memory_size, "stack_dtype": self.stack_dtype}
         super()._setup_model()
         self._create_aliases()
-        self._ent_schedule = LinearSchedule(self.ent_weight_initial, self.ent_weight_final, 1.0)
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
         self.q_net = self.policy.q_net
-        self.q_net_targets = self.policy.q_net_targets
+        self.twin_targets = self.policy.twin_targets
 
-    # -- schedules ---------------------------------------------------------------------------
+    # -- schedules ---------------------------------------------------------------------------------------
     @property
     def scaled_ent_weight(self) -> float:
-        """``tau_bar_k`` of the current iteration k: linear from ``ent_weight_initial`` to
-        ``ent_weight_final`` over ``ent_decay_steps`` environment steps, taken at the step iteration k
-        started (so the critic's targets and the policy update of one iteration share one ``tau_k``)."""
+        """``tau_bar_k`` of the current iteration k: linear from ``ent_weight_initial`` to ``ent_weight_final``
+        over ``ent_decay_steps`` environment steps, taken at the step iteration k started (so the critic's
+        targets and the policy update of one iteration share one ``tau_k``)."""
         if self.ent_decay_steps == 0:
             return self.ent_weight_final
-        return self._ent_schedule(1.0 - min(self._iteration_start / self.ent_decay_steps, 1.0))
+        schedule = LinearSchedule(self.ent_weight_initial, self.ent_weight_final, 1.0)
+        return schedule(1.0 - min(self._iteration_start / self.ent_decay_steps, 1.0))
 
     @property
     def ent_weight(self) -> float:
         """``tau_k = tau_bar_k / log(n)`` (SPEC Sec. 1)."""
         return entropy_weight(self.scaled_ent_weight, int(self.action_space.n))
 
-    # -- acting ------------------------------------------------------------------------------
+    # -- acting (SPEC Sec. 4) ----------------------------------------------------------------------------
+    @th.no_grad()
+    def _logits_of(self, obs: np.ndarray | dict[str, np.ndarray]) -> th.Tensor:
+        return self.policy.logits(self.policy.obs_to_tensor(obs)[0])
+
     def _behavior_actions(self, xi: th.Tensor) -> np.ndarray:
-        """Actions of the behaviour policy (SPEC Sec. 4) for logits ``xi`` ``(n, n_actions)``."""
-        if self.behavior == "epsilon_greedy" and len(self.actor) > 0:
+        """Actions of the behaviour policy for logits ``xi`` ``(n, n_actions)``."""
+        n = int(self.action_space.n)
+        if self.behavior == "epsilon_softmax":
+            actions = th.multinomial(F.softmax(xi, dim=1), 1)[:, 0]
+        elif self.behavior == "epsilon_greedy" and len(self.actor) > 0:
             actions = xi.argmax(dim=1)
         elif self.behavior == "epsilon_greedy":  # iteration 0: xi = 0 ties everywhere, the greedy set is A
-            actions = th.randint(int(self.action_space.n), (xi.shape[0],), device=xi.device)
+            actions = th.randint(n, (xi.shape[0],), device=xi.device)
         else:
-            actions = th.multinomial(F.softmax(xi, dim=1), 1)[:, 0]
+            raise ValueError(f"behavior={self.behavior!r} is invalid")
         actions_np = actions.cpu().numpy()
         explore = np.random.rand(len(actions_np)) < self.epsilon
         if explore.any():
-            actions_np[explore] = np.random.randint(int(self.action_space.n), size=int(explore.sum()))
+            actions_np[explore] = np.random.randint(n, size=int(explore.sum()))
         return actions_np
-
-    @th.no_grad()
-    def _logits_of(self, obs: np.ndarray) -> th.Tensor:
-        obs_tensor, _ = self.policy.obs_to_tensor(obs)
-        return self.policy.logits(obs_tensor)
-
-    def _acting_logits(self) -> th.Tensor:
-        """``xi`` of ``self._last_obs``, ``(n_envs, n_actions)``: computed already, being computed, or now."""
-        if isinstance(self._last_logits, Future):
-            self._last_logits = self._last_logits.result()[0]
-        if self._last_logits is None:
-            assert self._last_obs is not None, "self._last_obs was not set"
-            self._last_logits = self._logits_of(self._last_obs)  # type: ignore[arg-type]
-        return self._last_logits
 
     def _sample_action(
         self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
@@ -271,33 +313,8 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         if self.num_timesteps < learning_starts:
             actions = np.array([self.action_space.sample() for _ in range(n_envs)])
         else:
-            actions = self._behavior_actions(self._acting_logits())
+            actions = self._behavior_actions(self._acting.acting_logits(self._logits_of, self._last_obs))
         return actions, actions
-
-    def _next_state_logits(
-        self, new_obs: np.ndarray, terminal: np.ndarray | None, ended: list[int]
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """(``xi`` of ``new_obs``, to act on next; ``xi`` of the transitions' next states, to store).
-
-        They differ only for the envs in ``ended``: after a reset, ``new_obs`` is the next episode's
-        first observation, and the stored next state is the final observation ``terminal``.
-        """
-        if not ended:
-            logits = self._logits_of(new_obs)
-            return logits, logits
-        if isinstance(new_obs, np.ndarray) and isinstance(terminal, np.ndarray):
-            # one pass over the stack for both (acting reads every slot's weights once per pass)
-            both = self._logits_of(np.concatenate([new_obs, terminal]))
-            logits, final = both[: len(new_obs)], both[len(new_obs) :]
-        else:  # dict observations
-            logits, final = self._logits_of(new_obs), self._logits_of(terminal)  # type: ignore[arg-type]
-        stored = logits.clone()
-        stored[ended] = final
-        return logits, stored
-
-    def _worker_idle(self) -> bool:
-        """No acting job of the worker is still running (a prefetched minibatch would queue behind it)."""
-        return not (isinstance(self._last_logits, Future) and not self._last_logits.done())
 
     def _store_transition(
         self,
@@ -312,15 +329,9 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         assert isinstance(replay_buffer, LogitsCache)
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
-        terminal = _stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
-        if overlap_enabled(self.overlap_acting, self.device):
-            # Runs while the critic trains; the next action and any read of this row wait for it
-            future = self._worker.submit(self._next_state_logits, _copy_observations(new_obs), terminal, ended)
-            self._last_logits = future
-            replay_buffer.store_next_logits(lambda: future.result()[1])
-        else:
-            self._last_logits, stored = self._next_state_logits(new_obs, terminal, ended)  # type: ignore[arg-type]
-            replay_buffer.store_next_logits(stored)
+        terminal = stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
+        overlap = overlap_enabled(self.overlap_acting, self.device)
+        self._acting.submit(self._logits_of, new_obs, terminal, ended, replay_buffer, overlap)
 
     def predict(
         self,
@@ -339,117 +350,118 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             actions = self._behavior_actions(self.policy.logits(obs_tensor))
         return (actions if vectorized else actions.squeeze(axis=0)), state
 
-    # -- learning ----------------------------------------------------------------------------
+    # -- policy evaluation: the critic (paper Alg. 1, SPEC Sec. 5) ---------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        tau = self.ent_weight
-
-        def minibatch() -> tuple[LogitsReplayBufferSamples, th.Tensor]:
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            with th.no_grad():
-                y = self._td_target(data.next_observations, data.next_logits, data.rewards, data.dones, tau)
-            return data, y
-
-        overlap = overlap_enabled(self.overlap_targets, self.device)
-        loss_sum = th.zeros((), device=self.device)
-        q_sum = th.zeros((), device=self.device)
-        q_max = th.full((), -math.inf, device=self.device)
-        prefetched: Future | None = None
-        for step in range(gradient_steps):
-            # Minibatches are drawn one after the other, on whichever thread: the same draws as sequentially
-            data, y = prefetched.result() if prefetched is not None else minibatch()
-            prefetched = None
-            targets_change = (self._n_updates + 1) % self.target_update_interval == 0
-            if overlap and step + 1 < gradient_steps and not targets_change and self._worker_idle():
-                prefetched = self._worker.submit(minibatch)  # the next target, beside this step
-            q = self.q_net(data.observations).gather(1, data.actions.long())
+        for data, y in self._minibatches(gradient_steps, batch_size, self.ent_weight):  # sample, TD target
+            q = self.q_net(data.observations).gather(1, data.actions.long())  # Q(s, a)
             loss = F.mse_loss(q, y)
-            loss_sum += loss.detach()
-            q_seen = q.detach()
-            q_sum += q_seen.mean()
-            q_max = th.maximum(q_max, q_seen.max())
             self.policy.optimizer.zero_grad()
             loss.backward()
             if self.max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
             self._n_updates += 1
-            if targets_change:
-                self._update_targets()
+            if self._n_updates % self.target_update_interval == 0:
+                self.twin_targets.update(self.q_net)  # hard: the older takes the newer, the newer the critic
+            self._critic_log.add(loss, q)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        # Accumulated on the device: read back once per log dump, not once per step (no GPU sync)
-        self._loss_sum = loss_sum if self._loss_sum is None else self._loss_sum + loss_sum
-        self._q_sum = q_sum if self._q_sum is None else self._q_sum + q_sum
-        self._q_max = q_max if self._q_max is None else th.maximum(self._q_max, q_max)
-        self._loss_count += gradient_steps
-        if self.num_timesteps >= self._next_policy_update:
-            self._policy_update()
+
+    def _minibatches(self, n: int, batch_size: int, tau: float) -> Any:
+        """``n`` minibatches and their TD targets (the acting pipeline gathers them, ahead where it may)."""
+        buffer, env = self.replay_buffer, self._vec_normalize_env
+        statistics = observation_statistics(env)
+        cached = statistics != "live" and statistics == self._cache_statistics  # else xi(s') from the stack itself
+        start = self._n_updates
+
+        def draw() -> tuple[tuple[np.ndarray, np.ndarray], th.Tensor | None]:
+            rows = buffer.draw(batch_size)
+            u = th.rand(batch_size, 1, device=self.device) if self.target_estimate == "sample" else None
+            return rows, u
+
+        @th.no_grad()
+        def compute(draws: tuple[tuple[np.ndarray, np.ndarray], th.Tensor | None]) -> tuple[Any, th.Tensor]:
+            (batch_inds, env_indices), u = draws
+            data = buffer.samples_at(batch_inds, env_indices, env=env)
+            next_logits = data.next_logits if cached else self.policy.logits(data.next_observations)
+            return data, self._td_target(data, next_logits, tau, u)
+
+        overlap = overlap_enabled(self.overlap_targets, self.device)
+        return self._acting.minibatches(
+            n, draw, compute, lambda step: overlap and (start + step + 1) % self.target_update_interval != 0
+        )
 
     def _td_target(
-        self, next_obs: th.Tensor, next_logits: th.Tensor, rewards: th.Tensor, dones: th.Tensor, tau: float
+        self, data: LogitsReplayBufferSamples, next_logits: th.Tensor, tau: float, u: th.Tensor | None
     ) -> th.Tensor:
-        """``y = c r + gamma (1 - done) V(s')`` with the soft value of ``pi_k`` (SPEC Sec. 5), ``(batch, 1)``."""
-        q_targets = self.q_net_targets.q_values(self.policy.features(next_obs))  # (2, batch, n_actions)
-        q_next = q_targets.mean(dim=0) if self.target_agg == "mean" else q_targets.min(dim=0).values
+        """``y = c r + gamma (1 - done) V(s')`` with the soft value of ``pi_k`` (SPEC Sec. 5), ``(batch, 1)``.
+
+        :param next_logits: ``xi_k(s')`` ``(batch, n_actions)``.
+        :param u: uniforms ``(batch, 1)`` for the one-sample estimate ``a' ~ pi_k`` (the paper); None: the exact
+            expectation over actions.
+        """
+        q_next = TARGET_AGGREGATES[self.target_agg](self.twin_targets(self.policy.preprocess(data.next_observations)))
         log_pi = F.log_softmax(next_logits, dim=1)
         soft_q = q_next - tau * log_pi  # Q(s', a') - tau log pi(a'|s')
-        if self.target_estimate == "sample":
-            next_actions = th.multinomial(log_pi.exp(), 1)
-            v_next = soft_q.gather(1, next_actions)  # one sample a' ~ pi_k (the paper)
+        if u is not None:
+            v_next = soft_q.gather(1, sample_actions(log_pi.exp(), u))  # one sample a' ~ pi_k
         else:
-            v_next = (log_pi.exp() * soft_q).sum(dim=1, keepdim=True)  # exact expectation
-        return self.reward_scale * rewards + self.gamma * (1.0 - dones) * v_next
+            v_next = (log_pi.exp() * soft_q).sum(dim=1, keepdim=True)  # E_{a' ~ pi_k}
+        return self.reward_scale * data.rewards + self.gamma * (1.0 - data.dones) * v_next
 
-    def _update_targets(self) -> None:
-        """Hard update of the twin targets: the older takes the newer, the newer takes the online critic.
+    # -- the policy update (paper Alg. 1, SPEC Sec. 2 and 7) ---------------------------------------------
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> RolloutReturn:
+        # An iteration ends after its last gradient step and before the next action
+        self._end_iteration_if_due()
+        return super().collect_rollouts(*args, **kwargs)
 
-        The targets are a ring of two: pushing the online critic overwrites the older snapshot.
-        """
-        self.q_net_targets.push(self.q_net)
+    def _end_iteration_if_due(self) -> None:
+        if self.num_timesteps >= self._next_policy_update and self.num_timesteps > self.learning_starts:
+            self._policy_update()
 
     @th.no_grad()
     def _policy_update(self) -> None:
-        """End of iteration k: push the critic on the stack and update every cached logit (SPEC Sec. 2, 7)."""
-        self._join_acting()  # the worker thread must not read the stack while it changes
+        """End of iteration k: plan the EPMD step (M = the stack's capacity), refresh the cache with it, apply it
+        to the stack. Atomic: an interrupt or an error before the commit leaves stack and cache as they were."""
+        self._acting.join()  # the worker must not read the stack while it changes
         tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
-        update = policy_update(
-            self.actor.weights,
-            tau=tau,
-            eta=self.kl_weight,
-            memory_size=self.memory_size,
-            weight_correction=self.weight_correction,
-        )
-        self.q_net.set_training_mode(False)
-        evicted_slot = self.actor.oldest_slot if update.evicts else None
+        plan = self.actor.plan(tau=tau, eta=self.kl_weight, weight_correction=self.weight_correction)
+        staged = self.actor.stage(self.q_net)  # Q^k as the stack will hold it
+        statistics = observation_statistics(self._vec_normalize_env)
+        incremental = statistics == self._cache_statistics and statistics != "live"
         rows = self._diagnostic_rows()
-        logits_before = self.replay_buffer.next_logits[rows].clone()
-
-        def q_evicted(obs: th.Tensor) -> th.Tensor:
-            assert evicted_slot is not None
-            return self.actor.slot_q_values(evicted_slot, self.policy.features(obs))
-
-        self.replay_buffer.refresh_logits(update, self.q_net, q_evicted, env=self._vec_normalize_env)
-        self.actor.apply_policy_update(update, self.q_net)
-        self._last_logits = None
-        self._n_policy_updates += 1
-        self._iteration_start = self.num_timesteps
-        while self._next_policy_update <= self.num_timesteps:
-            self._next_policy_update += self.policy_update_interval
-
-        logits_after = self.replay_buffer.next_logits[rows]
-        log_p_new = F.log_softmax(logits_after, dim=-1)
-        log_p_old = F.log_softmax(logits_before, dim=-1)
-        kl = (log_p_new.exp() * (log_p_new - log_p_old)).sum(-1).mean()
-        entropy = -(log_p_new.exp() * log_p_new).sum(-1).mean()
-        _, beta = mirror_descent_coefficients(tau, self.kl_weight)
+        before = self.replay_buffer.next_logits[rows] if incremental else None
+        logits = None
+        if incremental:
+            oldest = self.actor.oldest_slot if plan.evicts else 0
+            logits = self.replay_buffer.refreshed_logits(
+                plan,
+                lambda obs: self.actor.staged_q_values(staged, self.policy.preprocess(obs)),
+                lambda obs: self.actor.slot_q_values(oldest, self.policy.preprocess(obs)),
+                env=self._vec_normalize_env,
+            )
+        with deferred_interrupts():  # the commit: in-place copies and assignments, never half done
+            self.actor.commit(staged, plan.new_weight, plan.scale)
+            if logits is not None:
+                self.replay_buffer.next_logits = logits
+            self._acting.forget()
+            self._n_policy_updates += 1
+            self._iteration_start = self.num_timesteps
+            while self._next_policy_update <= self.num_timesteps:
+                self._next_policy_update += self.policy_update_interval
+        if not incremental:
+            self._rebuild_cache()
         self.logger.record("train/policy_updates", self._n_policy_updates)
         self.logger.record("train/stack_size", len(self.actor))
-        self.logger.record("train/tau", tau)
+        self.logger.record("train/tau", plan.tau)
         self.logger.record("train/scaled_ent_weight", tau_bar)
-        self.logger.record("train/beta", beta)
-        self.logger.record("train/policy_entropy", float(entropy))
-        self.logger.record("train/kl", float(kl))
+        self.logger.record("train/beta", plan.scale)
+        if before is not None:
+            log_p_new = F.log_softmax(self.replay_buffer.next_logits[rows], dim=-1)
+            log_p_old = F.log_softmax(before, dim=-1)
+            self.logger.record("train/kl", float((log_p_new.exp() * (log_p_new - log_p_old)).sum(-1).mean()))
+            self.logger.record("train/policy_entropy", float(-(log_p_new.exp() * log_p_new).sum(-1).mean()))
 
     def _diagnostic_rows(self, n: int = 1024) -> tuple[th.Tensor, th.Tensor]:
         """A replay batch (row, env) of stored next states on which the KL and entropy are logged."""
@@ -457,18 +469,36 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         rows = np.random.randint(0, size, n), np.random.randint(0, n_envs, n)
         return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 
+    @th.no_grad()
+    def _rebuild_cache(self) -> None:
+        """Recompute every cached logit from the stack (the paper's full recompute: ``size * n_envs * M`` network
+        evaluations), for the observation statistics of now; while they move at every step (VecNormalize in
+        training mode), the cache is not used and not rebuilt."""
+        statistics = observation_statistics(self._vec_normalize_env)
+        if statistics == "live" or self.replay_buffer is None:
+            self._cache_statistics = statistics
+            return
+        start = time.perf_counter()
+        rows_per_pass = max(16, 2**16 // max(1, len(self.actor)))  # bounds the activations of M networks
+        logits = self.replay_buffer.recomputed_logits(
+            lambda obs: self.policy.logits(obs), env=self._vec_normalize_env, chunk_size=rows_per_pass
+        )
+        self.replay_buffer.next_logits = logits
+        self._cache_statistics = statistics
+        self.replay_buffer.stamp = self._stack_stamp()
+        if self.verbose >= 1 and self.replay_buffer.size() > 0:
+            print(
+                f"StaQ: rebuilt the logits of {self.replay_buffer.size()} replay rows in {time.perf_counter() - start:.1f} s"
+            )
+
     def dump_logs(self) -> None:
         """SB3's ``dump_logs``, with, since the previous dump: ``train/loss`` the mean critic loss,
         ``train/q_mean`` the mean of ``Q(s, a)`` over the minibatches, ``train/q_max`` the largest ``Q(s, a)``
         in any of them (an overestimating critic shows there first)."""
-        if self._loss_sum is not None and self._loss_count > 0:
-            self.logger.record("train/loss", float(self._loss_sum) / self._loss_count)
-            if self._q_sum is not None and self._q_max is not None:
-                self.logger.record("train/q_mean", float(self._q_sum) / self._loss_count)
-                self.logger.record("train/q_max", float(self._q_max))
-        self._loss_sum, self._q_sum, self._q_max, self._loss_count = None, None, None, 0
+        self._critic_log.record(self.logger)
         super().dump_logs()
 
+    # -- learning ----------------------------------------------------------------------------------------
     def _setup_learn(
         self,
         total_timesteps: int,
@@ -477,12 +507,23 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> Any:
-        if reset_num_timesteps:
-            # iterations count from step 0 again
+        if reset_num_timesteps:  # iterations count from step 0 again
             self._iteration_start = 0
             self._next_policy_update = self.learning_starts + self.policy_update_interval
-        self._last_logits = None  # the environment may be reset
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        self._acting.forget()  # the environment may be reset
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        statistics = observation_statistics(self._vec_normalize_env)
+        if statistics == "live":
+            warnings.warn(
+                "VecNormalize normalises observations with statistics that move at every step (training=True): "
+                "StaQ's cache of replay logits cannot follow them exactly, so every minibatch's next-state logits "
+                "are computed from the stack (M network evaluations per sampled state, SPEC Sec. 7). To keep the "
+                "cache, freeze the statistics (env.training = False) or use VecNormalize(norm_obs=False)",
+                stacklevel=3,
+            )
+        if statistics != self._cache_statistics:
+            self._rebuild_cache()
+        return result
 
     def learn(
         self: SelfStaQ,
@@ -499,7 +540,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         )
         try:
             with threads_beside_worker(beside_worker):
-                return super().learn(
+                super().learn(
                     total_timesteps=total_timesteps,
                     callback=callback,
                     log_interval=log_interval,
@@ -507,70 +548,69 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
                     reset_num_timesteps=reset_num_timesteps,
                     progress_bar=progress_bar,
                 )
+                self._end_iteration_if_due()  # a budget that ends on an iteration's last step
         finally:
-            self._join_acting()
-
-    def _join_acting(self) -> None:
-        """Wait for the worker thread's forward pass (and store its pending logits), so that nothing reads the
-        stack while a policy update changes it, after ``learn()`` returns, or while the model is pickled."""
-        if isinstance(self._last_logits, Future):
-            self._last_logits = self._last_logits.result()[0]
-        if self.replay_buffer is not None:
-            self.replay_buffer.resolve_pending()
+            self._acting.join()
+        return self
 
     def __getstate__(self) -> dict[str, Any]:
-        # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the worker copies as a new one
-        self._join_acting()
+        # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the pipeline copies as a new one
+        self._acting.join()
         return self.__dict__.copy()
 
-    # -- saving ------------------------------------------------------------------------------
-    def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer`` after checking that the buffer fits (:class:`~staq_sb3.guards.DataGuards`);
-        the cached logits move to this model's device."""
-        super().load_replay_buffer(path, truncate_last_traj)
-        self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
-
+    # -- saving ------------------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "q_net_targets", "_last_logits", "_worker", "_ent_schedule"]
-        excluded += ["_loss_sum", "_q_sum", "_q_max", "_loss_count"]
+        excluded = ["actor", "q_net", "twin_targets", "_acting", "_critic_log", "_cache_statistics"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
+    def set_parameters(
+        self, load_path_or_dict: str | pathlib.Path | dict[str, Any], exact_match: bool = True, device: Any = "auto"
+    ) -> None:
+        """SB3's ``set_parameters``, all or nothing: every tensor and the stacks' state are checked before anything
+        is written (a refused file raises ``ValueError`` and changes nothing), and the cached replay logits are
+        rebuilt for the stack that was loaded."""
+        if isinstance(load_path_or_dict, dict):
+            params = dict(load_path_or_dict)
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        if "policy" in params:
+            params["policy"] = self.policy.check_state_dict(params["policy"], strict=exact_match)
+        if "policy.optimizer" in params:
+            check_optimizer_state(self.policy.optimizer, params["policy.optimizer"])
+        with restored_on_error(self.policy, self.policy.optimizer):
+            super().set_parameters(params, exact_match=exact_match, device=device)
+        self._acting.forget()
+        if self.replay_buffer is not None and self.replay_buffer.size() > 0:
+            self._rebuild_cache()
+
+    def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer`` after checking that the buffer fits (:class:`~staq_sb3.guards.DataGuards`);
+        the cached logits move to this model's device, and are rebuilt if they were saved for another stack."""
+        super().load_replay_buffer(path, truncate_last_traj)
+        self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
+        if getattr(self.replay_buffer, "stamp", None) != self._stack_stamp():
+            self._rebuild_cache()
+
+    def save_replay_buffer(self, path: str | pathlib.Path | Any) -> None:
+        self._acting.join()
+        if self.replay_buffer is not None:
+            self.replay_buffer.stamp = self._stack_stamp()  # which stack its logits belong to
+        super().save_replay_buffer(path)
+
+    def _stack_stamp(self) -> tuple[int, int, float]:
+        """Tells stacks apart: the policy updates made, the networks held, a checksum of the newest one."""
+        if len(self.actor) == 0:
+            return self._n_policy_updates, 0, 0.0
+        newest = next(iter(self.actor.stored(slice(self.actor.newest_slot, self.actor.newest_slot + 1)).values()))
+        return self._n_policy_updates, len(self.actor), float(newest.double().sum())
+
     @classmethod
     def load(cls: type[SelfStaQ], path: str | pathlib.Path | Any, env: GymEnv | None = None, **kwargs: Any) -> SelfStaQ:  # type: ignore[override]
-        """Load a StaQ model saved with :meth:`save`; a file that is not a StaQ model raises ``ValueError``."""
-        if isinstance(path, (str, pathlib.Path)):
-            _check_staq_save_file(path)
+        """SB3's ``load`` (:meth:`DataGuards.load <staq_sb3.guards.DataGuards.load>`: the file and every keyword
+        override checked first); the loaded model's replay cache is rebuilt at its next ``learn()`` if needed."""
         model = super().load(path, env=env, **kwargs)
-        model._last_logits, model._loss_sum, model._q_sum, model._q_max = None, None, None, None
+        model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), CriticLog(), None
         return model
-
-
-def _stack_observations(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
-    """``np.stack`` of observations, key by key for Dict observations."""
-    if isinstance(observations[0], dict):
-        return {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
-    return np.stack(observations)
-
-
-def _copy_observations(obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
-    """A copy of a batch of observations (a dict of arrays for Dict observations)."""
-    return {key: np.array(value) for key, value in obs.items()} if isinstance(obs, dict) else np.array(obs)
-
-
-def _check_staq_save_file(path: str | pathlib.Path) -> None:
-    path = pathlib.Path(path)
-    if not path.exists() and path.with_suffix(".zip").exists():
-        path = path.with_suffix(".zip")
-    if not path.exists():
-        raise FileNotFoundError(f"no StaQ model at {path}")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
-    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"{path} is not a StaQ model (not an SB3 save file: {error})") from error
-    missing = [key for key in ("memory_size", "policy_update_interval", "kl_weight") if key not in data]
-    if missing:
-        raise ValueError(f"{path} is an SB3 save file but not a StaQ model (missing {missing})")

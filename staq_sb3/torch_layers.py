@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
+
+MINATAR_GRID = (10, 10)
+"""Height and width of MinAtar's observations (Young & Tian, 2019): ``(10, 10, C)``, channels last."""
+
+
+def is_minatar_grid(observation_space: spaces.Space) -> bool:
+    """Whether ``observation_space`` is a MinAtar grid: a ``Box`` of shape ``(10, 10, C)`` in {0, 1}, boolean
+    (what MinAtar's Gymnasium envs give) or uint8. Anything else is left to SB3's image checks."""
+    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 3:
+        return False
+    if observation_space.shape[:2] != MINATAR_GRID or observation_space.dtype not in (np.bool_, np.uint8):
+        return False
+    return bool(np.all(observation_space.low == 0) and np.all(observation_space.high == 1))
 
 
 class MinAtarCNN(BaseFeaturesExtractor):

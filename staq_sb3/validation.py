@@ -31,6 +31,7 @@ F = TypeVar("F", bound=Callable[..., None])
 BEHAVIORS = ("epsilon_softmax", "epsilon_greedy")
 TARGET_AGGS = ("mean", "min")
 TARGET_ESTIMATES = ("sample", "expected")
+STACK_DTYPES = ("float32", "float16", "bfloat16")
 
 
 class UnsupportedSpaceError(AssertionError, ValueError):
@@ -190,7 +191,7 @@ OFF_POLICY_ARGUMENTS: dict[str, Rule] = {
     "batch_size": integer(1),
     "gamma": number(0.0, 1.0),
     "train_freq": train_freq,
-    "gradient_steps": integer(1, or_minus_one=True),
+    "gradient_steps": integer(0, or_minus_one=True),
     "replay_buffer_class": subclass_of(ReplayBuffer),
     "replay_buffer_kwargs": instance_of(dict, "a dict of keyword arguments"),
     "optimize_memory_usage": boolean(),
@@ -220,6 +221,7 @@ STAQ_ARGUMENTS: dict[str, Rule] = {
     "target_update_interval": integer(1),
     "weight_correction": boolean(),
     "target_estimate": one_of(*TARGET_ESTIMATES),
+    "stack_dtype": one_of(*STACK_DTYPES),
     "max_grad_norm": number(0.0, low_open=True, optional=True, note="None: no clipping"),
     "overlap_acting": boolean(optional=True, note="None: on for the CPU with >= 2 cores"),
     "overlap_targets": boolean(optional=True, note="None: on for the CPU with >= 2 cores"),
@@ -245,8 +247,9 @@ MDQN_ARGUMENTS: dict[str, Rule] = {
 def staq_relations(arguments: dict[str, Any]) -> None:
     """What StaQ's arguments must satisfy together."""
     policy_kwargs = arguments["policy_kwargs"] or {}
-    if policy_kwargs.get("memory_size", arguments["memory_size"]) != arguments["memory_size"]:
-        raise invalid("policy_kwargs", policy_kwargs, "memory_size is StaQ's own argument, not a policy keyword")
+    for own in ("memory_size", "stack_dtype"):
+        if policy_kwargs.get(own, arguments[own]) != arguments[own]:
+            raise invalid("policy_kwargs", policy_kwargs, f"{own} is StaQ's own argument, not a policy keyword")
 
 
 def check_arguments(

@@ -103,13 +103,14 @@ def sample_staq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
       ``n_timesteps`` and ``learning_starts``, which the patched RL-Zoo objective sets from
       ``-n`` and the config), the range is capped at ``n_timesteps - learning_starts`` (its lower
       end too, if needed), so every trial makes at least one policy update; a warning says so.
-      A budget at or below ``learning_starts`` is refused (ValueError). From your own Optuna
+      From your own Optuna
       loop, ``trial.set_user_attr("n_timesteps", n)`` before sampling does the same.
       Why clamp rather than only warn: RL-Zoo users shrink ``-n`` for quick searches (``-n
       5000`` in the README) and expect each trial's score to measure learning; a trial without
       a policy update scores the initial uniform policy, which is noise to TPE and a wasted
       trial (about 40% of them at ``-n 5000``, all of them at ``-n 1000``). With a budget of
-      ``learning_starts + 10000`` or more the paper's range is used unchanged.
+      ``learning_starts + 10000`` or more the paper's range is used unchanged. A budget at or below
+      ``learning_starts`` (a smoke run) keeps the range and warns that no trial will update its policy.
     - ``reward_scale`` c [0.3, 300] log: paper 10 (Classic), 1 (Hopper), 200 (MinAtar); it sets
       how large Q is relative to the entropy weight.
 
@@ -142,12 +143,16 @@ def _policy_update_interval_range(trial: optuna.Trial, low: int, high: int) -> t
         return low, high
     learning_starts = int(trial.user_attrs.get("learning_starts", _staq_default("learning_starts")))
     room = int(n_timesteps) - learning_starts
-    if room < 1:
-        raise ValueError(
-            f"n_timesteps={n_timesteps} is invalid: StaQ's first policy update comes after "
-            f"learning_starts={learning_starts} + policy_update_interval (>= 1) steps, so no trial would "
-            f"ever update its policy; give -n > {learning_starts} (or a lower learning_starts)"
+    if room < 1:  # a smoke run (RL-Zoo's own tests use -n 100): allowed, and said loudly
+        warnings.warn(
+            f"staq_sb3: NO TRIAL WILL UPDATE ITS POLICY: StaQ's first policy update comes after "
+            f"learning_starts={learning_starts} + policy_update_interval (>= 1) steps, more than "
+            f"n_timesteps={n_timesteps}; every trial scores the uniform initial policy. Give -n > "
+            f"{learning_starts} (or a lower learning_starts) for a search that measures learning",
+            UserWarning,
+            stacklevel=3,
         )
+        return low, high
     if room >= high:
         return low, high
     warnings.warn(

@@ -3,7 +3,8 @@
 Each template is a policy a user could pick: ``mlp`` (MlpPolicy, the MLP stack layout), ``cnn``
 (CnnPolicy with NatureCNN on a tiny uint8 image), ``dict`` (MultiInputPolicy on a Dict of an image and a
 vector) and ``batchnorm`` (MlpPolicy with an extractor holding BatchNorm and Dropout); ``minatar``
-(CnnPolicy on a 10x10x4 grid in {0, 1}, MinAtarCNN) runs where a test names it.
+(CnnPolicy on MinAtar's 10x10x4 boolean grid, MinAtarCNN) runs where a test names it. :class:`MLPNet` and
+:func:`mlp_stack` are a bare MLP critic and its stack, for tests of the stack alone.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from torch import nn
 
 from staq_sb3.policies import StaQPolicy
+from staq_sb3.stacked import QStack
 from staq_sb3.staq import StaQ
 
 N_ACTIONS = 3
@@ -45,7 +47,7 @@ class TinyEnv(gym.Env):
 
 IMAGE = spaces.Box(0, 255, (36, 36, 1), np.uint8)  # the smallest image NatureCNN takes, channels last
 VECTOR = spaces.Box(-1.0, 1.0, (5,), np.float32)
-GRID = spaces.Box(0.0, 1.0, (10, 10, 4), np.float32)  # MinAtar-like: 10x10, 4 channels, channels last
+GRID = spaces.Box(0, 1, (10, 10, 4), bool)  # MinAtar's: 10x10, 4 channels, channels last, boolean
 
 
 class BatchNormExtractor(BaseFeaturesExtractor):
@@ -118,3 +120,27 @@ def randomize(policy: StaQPolicy, seed: int) -> None:
     for name, b in policy.q_net.named_buffers():
         if b.is_floating_point():
             b.uniform_(0.5, 1.5) if name.endswith("running_var") else b.normal_(0.0, 0.3)
+
+
+class MLPNet(nn.Module):
+    """A critic as the stacks see it: a parameter-free extractor (flatten) and an MLP head (SB3's ``create_mlp``)."""
+
+    def __init__(self, n_in: int, n_actions: int, arch: list[int], activation: type[nn.Module] = nn.ReLU) -> None:
+        super().__init__()
+        self.features_extractor = nn.Flatten()
+        self.q_net = nn.Sequential(*create_mlp(n_in, n_actions, arch, activation))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.q_net(self.features_extractor(x))
+
+
+def mlp_net(seed: int, n_in: int, arch: list[int], n_actions: int, activation: type[nn.Module] = nn.ReLU) -> MLPNet:
+    th.manual_seed(seed)
+    return MLPNet(n_in, n_actions, arch, activation)
+
+
+def mlp_stack(
+    n_in: int, n_actions: int, arch: list[int], capacity: int, activation: type[nn.Module] = nn.ReLU, **kwargs: Any
+) -> QStack:
+    """An empty stack of MLP critics (the MLP evaluator)."""
+    return QStack(MLPNet(n_in, n_actions, arch, activation), n_actions, capacity, **kwargs)

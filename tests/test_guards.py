@@ -199,8 +199,14 @@ def test_load_replay_buffer_takes_a_buffer_that_fits(tmp_path, staq_with_buffer)
     other = StaQ("MlpPolicy", "CartPole-v1", seed=1, **STAQ_FAST).learn(60)
     other.save_replay_buffer(tmp_path / "buffer")
     staq_with_buffer.load_replay_buffer(tmp_path / "buffer")
-    assert staq_with_buffer.replay_buffer.pos == other.replay_buffer.pos
-    th.testing.assert_close(staq_with_buffer.replay_buffer.next_logits, other.replay_buffer.next_logits)
+    buffer = staq_with_buffer.replay_buffer
+    assert buffer.pos == other.replay_buffer.pos
+    np.testing.assert_array_equal(buffer.observations, other.replay_buffer.observations)
+    # its logits were those of the other model's stack: rebuilt for this one's
+    assert not th.equal(buffer.next_logits, other.replay_buffer.next_logits)
+    with th.no_grad():
+        direct = staq_with_buffer.policy.logits(th.as_tensor(buffer.next_observations[: buffer.pos, 0]))
+    th.testing.assert_close(buffer.next_logits[: buffer.pos, 0], direct)
 
 
 def test_mdqn_load_replay_buffer_refuses_another_envs_buffer(tmp_path):
@@ -210,3 +216,58 @@ def test_mdqn_load_replay_buffer_refuses_another_envs_buffer(tmp_path):
     with pytest.raises(ValueError, match=r"n_actions 3 \(the model's: 2\); .*observation shape \(6,\)"):
         model.load_replay_buffer(tmp_path / "acrobot")
     assert model.replay_buffer is own
+
+
+class HugeRewardAt(gym.Wrapper):
+    """CartPole whose ``at``-th step gives a finite reward that overflows float32 once multiplied by 10."""
+
+    def __init__(self, at: int, reward: float = 1e38) -> None:
+        super().__init__(gym.make("CartPole-v1"))
+        self.at, self.steps, self.reward = at, 0, reward
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        return obs, (self.reward if self.steps == self.at else reward), terminated, truncated, info
+
+
+def test_a_finite_reward_that_overflows_once_scaled_stops_learn_naming_reward_scale_and_step():
+    """1e38 is finite in float32 (the VecEnv's reward dtype); 10 times it is not: what the critic would see."""
+    model = make("StaQ", DummyVecEnv([lambda: Monitor(HugeRewardAt(50))]), reward_scale=10.0, seed=0)
+    with pytest.raises(
+        ValueError,
+        match=r"reward\[0\]=9\.99+\d*e\+37 is invalid: reward_scale=10 times it is inf in float32.* env index 0, step 50",
+    ):
+        model.learn(300)
+    assert model.replay_buffer.pos == 49
+    assert_finite_model(model)
+    # a reward the scale keeps finite is taken
+    make("StaQ", DummyVecEnv([lambda: Monitor(HugeRewardAt(50, 1e36))]), reward_scale=10.0, seed=0).learn(80)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ({"target_agg": "max"}, r"target_agg='max' is invalid: expected one of \('mean', 'min'\)"),
+        ({"epsilon": 3.0}, r"epsilon=3.0 is invalid: expected a finite number in \[0, 1\]"),
+        ({"kl_weight": -5}, r"kl_weight=-5 is invalid"),
+        ({"stack_dtype": "float64"}, r"stack_dtype='float64' is invalid"),
+        ({"memory_size": 5}, r"memory_size=5 is invalid: the file's model has memory_size=4 .* load it as saved"),
+    ],
+)
+def test_load_overrides_go_through_the_constructors_rules(tmp_path, override, message):
+    model = make("StaQ", "CartPole-v1", seed=0).learn(100)
+    model.save(tmp_path / "staq")
+    with pytest.raises(ValueError, match=message):
+        StaQ.load(tmp_path / "staq", **override)
+    loaded = StaQ.load(tmp_path / "staq", epsilon=0.2, target_agg="min")  # valid overrides are taken
+    assert loaded.epsilon == 0.2 and loaded.target_agg == "min"
+
+
+def test_mdqn_load_overrides_go_through_its_rules(tmp_path):
+    make("MDQN", "CartPole-v1", seed=0).save(tmp_path / "mdqn")
+    with pytest.raises(ValueError, match=r"temperature=-1.0 is invalid"):
+        MDQN.load(tmp_path / "mdqn", temperature=-1.0)
+    make("StaQ", "CartPole-v1").save(tmp_path / "staq")
+    with pytest.raises(ValueError, match="not a MDQN model"):
+        MDQN.load(tmp_path / "staq.zip")

@@ -4,10 +4,11 @@ import sys
 
 import pytest
 import torch as th
+from rounding import assert_within, stack_reference
+from templates import MLPNet, mlp_net, mlp_stack
 from torch import nn
 
 from staq_sb3 import kernels
-from staq_sb3.stacked import StackedQNet
 
 needs_kernel = pytest.mark.skipif(
     kernels.load() is None, reason="no native kernel on this machine (no compiler or ISA)"
@@ -124,16 +125,19 @@ def test_stack_mlp_propagates_nan_and_inf_as_the_float64_reference(monkeypatch, 
 @pytest.mark.parametrize("batch", [1, 3, 16, 20])
 def test_stack_gives_non_finite_logits_on_both_paths(batch):
     """The native path (batch <= 16) and the torch path agree: non-finite observation in, non-finite logits out."""
-    stack = StackedQNet(11, 7, [64, 32], capacity=4)
+    stack = mlp_stack(11, 7, [64, 32], capacity=4)
     for seed in range(4):
-        stack.push(make_mlp(seed, 11, [64, 32], 7), weight=0.5)
+        stack.push(mlp_net(seed, 11, [64, 32], 7), weight=0.5)
     x = non_finite_inputs(batch, 11)
     logits = stack(x)
     with kernels.native(False):
         expected = stack(x)
     assert th.equal(logits.isfinite(), expected.isfinite())
     assert not logits[: min(batch, 3)].isfinite().any()  # every action of a NaN/inf row
-    assert th.allclose(logits[3:], expected[3:], atol=1e-5)
+    if batch > 3:
+        _, xi_ref, _, xi_bound = stack_reference(stack, MLPNet(11, 7, [64, 32]), x[3:])
+        assert_within(logits[3:], xi_ref, xi_bound, "native")
+        assert_within(expected[3:], xi_ref, xi_bound, "torch")
 
 
 @needs_kernel
@@ -156,47 +160,43 @@ def test_supports_only_cpu_fp32_without_grad():
     assert not kernels.supports(th.randn(2, 3), w, w.double())  # every layer is checked
 
 
-def make_mlp(seed: int, n_in: int, arch: list[int], n_act: int) -> nn.Sequential:
-    th.manual_seed(seed)
-    sizes = [n_in, *arch]
-    layers: list[nn.Module] = []
-    for a, b in itertools.pairwise(sizes):
-        layers += [nn.Linear(a, b), nn.ReLU()]
-    return nn.Sequential(*layers, nn.Linear(sizes[-1], n_act))
-
-
 @pytest.mark.parametrize("batch", [1, 8, 16, 17, 64])
 def test_stack_on_both_paths_equals_the_pushed_networks(batch):
     """Small batches (native kernel where available) and large ones (torch) give each network's Q."""
-    stack = StackedQNet(11, 7, [64, 32], capacity=4)
-    nets = [make_mlp(i, 11, [64, 32], 7) for i in range(6)]  # wraps around
+    stack = mlp_stack(11, 7, [64, 32], capacity=4)
+    nets = [mlp_net(i, 11, [64, 32], 7) for i in range(6)]  # wraps around
     for net in nets:
         stack.push(net, weight=0.5)
     x = th.randn(batch, 11)
-    q = stack.q_values(x)
-    for j, net in enumerate(nets[-4:]):
-        assert th.allclose(q[j], net(x), atol=1e-5)
-    assert th.allclose(stack(x), 0.5 * sum(net(x) for net in nets[-4:]), atol=1e-5)
+    q_ref, xi_ref, q_bound, xi_bound = stack_reference(stack, MLPNet(11, 7, [64, 32]), x)
+    assert_within(stack.q_values(x), q_ref, q_bound, "Q-values")
+    assert_within(stack(x), xi_ref, xi_bound, "logits")
+    with th.no_grad():
+        for j, net in enumerate(nets[-4:]):
+            assert_within(net(x), q_ref[j], q_bound[j], f"network {j}")  # the stored ones are the pushed ones
 
 
 @pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
 def test_stack_activation_on_both_paths(activation):
     """ReLU runs fused in the kernel; other activations run per layer in torch between kernel calls."""
     th.manual_seed(0)
-    net = nn.Sequential(nn.Linear(5, 32), activation(), nn.Linear(32, 16), activation(), nn.Linear(16, 3))
-    stack = StackedQNet(5, 3, [32, 16], capacity=3, activation_fn=activation)
+    net = MLPNet(5, 3, [32, 16], activation)
+    stack = mlp_stack(5, 3, [32, 16], capacity=3, activation=activation)
     for _ in range(3):
         stack.push(net, weight=1.0)
     for batch in (1, 8, 40):
         x = th.randn(batch, 5)
-        assert th.allclose(stack.q_values(x), net(x).expand(3, -1, -1), atol=1e-5)
+        q_ref, xi_ref, q_bound, xi_bound = stack_reference(stack, net, x)
+        assert_within(stack.q_values(x), q_ref, q_bound, "Q-values")
         with kernels.native(False):
-            assert th.allclose(stack(x), 3 * net(x), atol=1e-5)
+            assert_within(stack(x), xi_ref, xi_bound, "logits, torch")
+        with th.no_grad():
+            assert_within(net(x), q_ref[0], q_bound[0], "the network")
 
 
 def test_empty_batch_gives_empty_logits():
-    stack = StackedQNet(3, 2, [8], capacity=2)
-    stack.push(make_mlp(0, 3, [8], 2))
+    stack = mlp_stack(3, 2, [8], capacity=2)
+    stack.push(mlp_net(0, 3, [8], 2))
     assert stack(th.zeros(0, 3)).shape == (0, 2)
     assert stack.q_values(th.zeros(0, 3)).shape == (1, 0, 2)
 
@@ -206,12 +206,13 @@ def test_fallback_without_compiler_warns_and_matches(tmp_path):
     code = (
         "import warnings, torch as th\n"
         "from staq_sb3 import kernels\n"
-        "from staq_sb3.stacked import StackedQNet\n"
+        "import sys; sys.path.insert(0, 'tests')\n"
+        "from templates import mlp_stack\n"
         "with warnings.catch_warnings(record=True) as caught:\n"
         "    warnings.simplefilter('always')\n"
         "    assert kernels.load() is None\n"
         "assert kernels.vector_isa() is None or any('unavailable' in str(w.message) for w in caught), caught\n"
-        "stack = StackedQNet(3, 2, [32], capacity=2)\n"
+        "stack = mlp_stack(3, 2, [32], capacity=2)\n"
         "print(stack(th.randn(4, 3)).shape)\n"
     )
     env = {"CC": "/bin/false", "STAQ_SB3_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}

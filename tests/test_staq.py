@@ -1,5 +1,6 @@
 import csv
 import threading
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +14,9 @@ from stable_baselines3.common.logger import configure
 
 from staq_sb3 import StaQ
 from staq_sb3.epmd import entropy_weight
+from staq_sb3.guards import observation_statistics
+from staq_sb3.staq import sample_actions
+from staq_sb3.threads import next_state_logits
 
 FAST = dict(
     learning_starts=50,
@@ -24,6 +28,14 @@ FAST = dict(
     ent_decay_steps=1000,
     policy_kwargs=dict(net_arch=[32, 32]),
 )
+
+
+class Batch(NamedTuple):
+    """What the TD target reads of a replay sample."""
+
+    next_observations: th.Tensor
+    rewards: th.Tensor
+    dones: th.Tensor
 
 
 def params(model: StaQ) -> dict[str, th.Tensor]:
@@ -98,8 +110,8 @@ def test_expected_target_equals_hand_computation(agg):
         **{k: v for k, v in FAST.items()},
     )
     th.manual_seed(0)
-    for name, t in model.q_net_targets.named_buffers():  # two different targets
-        if name.startswith(("weight", "bias")):
+    for name, t in model.twin_targets.named_buffers():  # two different targets
+        if name.startswith("slot__"):
             t.normal_()
     next_obs = th.randn(3, 4)
     xi = th.randn(3, 2)
@@ -107,8 +119,8 @@ def test_expected_target_equals_hand_computation(agg):
     dones = th.tensor([[0.0], [1.0], [0.0]])
     tau = 0.3
     with th.no_grad():
-        y = model._td_target(next_obs, xi, rewards, dones, tau)
-        q1, q2 = model.q_net_targets.q_values(next_obs)
+        y = model._td_target(Batch(next_obs, rewards, dones), xi, tau, None)
+        q1, q2 = model.twin_targets(next_obs)
     for i in range(3):
         pi = np.exp(xi[i].numpy()) / np.exp(xi[i].numpy()).sum()
         q = [
@@ -122,18 +134,25 @@ def test_expected_target_equals_hand_computation(agg):
 
 def test_sampled_target_is_unbiased_for_the_expected_one():
     model = StaQ("MlpPolicy", "CartPole-v1", **FAST)
-    for name, t in model.q_net_targets.named_buffers():
-        if name.startswith(("weight", "bias")):
+    for name, t in model.twin_targets.named_buffers():
+        if name.startswith("slot__"):
             t.normal_()
     next_obs = th.randn(1, 4).repeat(20000, 1)
     xi = th.tensor([[0.3, -0.2]]).repeat(20000, 1)
     zeros = th.zeros(20000, 1)
     with th.no_grad():
-        model.target_estimate = "sample"
-        sampled = model._td_target(next_obs, xi, zeros, zeros, 0.5).mean()
-        model.target_estimate = "expected"
-        expected = model._td_target(next_obs, xi, zeros, zeros, 0.5).mean()
+        sampled = model._td_target(Batch(next_obs, zeros, zeros), xi, 0.5, th.rand(20000, 1)).mean()
+        expected = model._td_target(Batch(next_obs, zeros, zeros), xi, 0.5, None).mean()
     assert float(sampled) == pytest.approx(float(expected), abs=0.02 * (1 + abs(float(expected))))
+
+
+def test_target_actions_follow_the_policy():
+    """The one-sample target's actions (inverse CDF of uniforms) have the policy's frequencies."""
+    probs = th.tensor([[0.1, 0.6, 0.3]]).repeat(30000, 1)
+    actions = sample_actions(probs, th.rand(30000, 1))
+    frequencies = th.bincount(actions[:, 0], minlength=3).double() / 30000
+    assert th.allclose(frequencies, probs[0].double(), atol=0.01)  # 4 standard deviations at most
+    assert int(sample_actions(th.tensor([[0.5, 0.5]]), th.ones(1, 1))) == 1  # u = 1: the last action, never 2
 
 
 def test_twin_targets_are_the_two_latest_snapshots():
@@ -145,9 +164,9 @@ def test_twin_targets_are_the_two_latest_snapshots():
             p.data.normal_()
         with th.no_grad():
             snapshots.append(model.q_net(x))
-        model._update_targets()
+        model.twin_targets.update(model.q_net)
     with th.no_grad():
-        older, newer = model.q_net_targets.q_values(x)
+        older, newer = model.twin_targets(x)
     assert th.allclose(older, snapshots[1], atol=1e-5) and th.allclose(newer, snapshots[2], atol=1e-5)
 
 
@@ -157,10 +176,10 @@ def test_targets_are_updated_every_target_update_interval_gradient_steps():
     # the newer target equals the online critic as of the last multiple of target_update_interval
     x = th.randn(4, 4)
     with th.no_grad():
-        newer = model.q_net_targets.q_values(x)[1]
+        newer = model.twin_targets(x)[1]
         assert not th.allclose(newer, model.q_net(x))  # the critic moved since
-        model._update_targets()
-        assert th.allclose(model.q_net_targets.q_values(x)[1], model.q_net(x))
+        model.twin_targets.update(model.q_net)
+        assert th.allclose(model.twin_targets(x)[1], model.q_net(x))
     assert model._n_updates // FAST["target_update_interval"] == 3
 
 
@@ -212,7 +231,7 @@ def test_save_load_gives_same_predictions_and_same_continued_training(tmp_path):
     model.save_replay_buffer(tmp_path / "buffer")
     loaded = StaQ.load(tmp_path / "staq", env=gym.make("CartPole-v1"))
     loaded.load_replay_buffer(tmp_path / "buffer")
-    assert loaded._loss_count == 0 and loaded._loss_sum is None  # the loss average restarts after a load
+    assert loaded._critic_log.steps == 0 and loaded._critic_log.loss is None  # the loss average restarts
     assert_same_params(params(model), params(loaded))
     assert len(loaded.actor) == len(model.actor) and loaded.actor.slot_order() == model.actor.slot_order()
     assert th.equal(loaded.replay_buffer.next_logits, model.replay_buffer.next_logits)
@@ -277,7 +296,7 @@ def test_model_pickles_and_forgets_the_worker_thread():
 
     model = StaQ("MlpPolicy", "CartPole-v1", seed=0, overlap_acting=True, **FAST).learn(200)
     clone = copy.deepcopy(model)
-    assert model._worker.started and not clone._worker.started  # a copy starts its own thread
+    assert model._acting.worker.started and not clone._acting.worker.started  # a copy starts its own thread
     obs = np.zeros((3, 4), np.float32)
     np.testing.assert_array_equal(clone.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert pickle.loads(pickle.dumps(model.replay_buffer)).next_logits.device.type == "cpu"
@@ -297,13 +316,13 @@ def test_minatar_style_image_observations_are_flattened():
     if env is None:
         pytest.skip("MinAtar ids not registered")
     model = StaQ("MlpPolicy", env, **FAST).learn(200)
-    assert model.actor.n_inputs == int(np.prod(env.observation_space.shape))
+    assert model.actor.stored()["q_net.0.weight"].shape[1] == int(np.prod(env.observation_space.shape))
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device")
 def test_cuda_device_trains():
     model = StaQ("MlpPolicy", "CartPole-v1", device="cuda", **FAST).learn(300)
-    assert model.actor.weight_0.is_cuda
+    assert all(t.is_cuda for t in model.actor.buffers())
 
 
 @pytest.mark.parametrize(
@@ -323,6 +342,8 @@ def test_cuda_device_trains():
         (dict(target_update_interval=0), "target_update_interval"),
         (dict(overlap_acting="yes"), "overlap_acting"),
         (dict(overlap_targets=1), "overlap_targets"),
+        (dict(stack_dtype="float64"), "stack_dtype"),
+        (dict(stack_dtype=th.float16), "stack_dtype"),
     ],
 )
 def test_bad_hyperparameters_raise_naming_the_argument(kwargs, name):
@@ -391,13 +412,13 @@ def test_overlapped_targets_give_the_same_run(target_estimate):
         model = StaQ(
             "MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), seed=3, overlap_targets=overlap, **settings
         )
-        sample, names = model.replay_buffer.sample, set()
+        samples_at, names = model.replay_buffer.samples_at, set()
 
-        def recording_sample(*args, sample=sample, names=names, **kwargs):
+        def recording_samples_at(*args, samples_at=samples_at, names=names, **kwargs):
             names.add(threading.current_thread().name)
-            return sample(*args, **kwargs)
+            return samples_at(*args, **kwargs)
 
-        model.replay_buffer.sample = recording_sample
+        model.replay_buffer.samples_at = recording_samples_at
         runs.append(model.learn(600))
         threads.append(names)
     assert not any(name.startswith("staq-worker") for name in threads[0])
@@ -417,10 +438,166 @@ def test_next_state_logits_act_on_the_reset_and_store_the_final_observation():
         model.actor.push(model.q_net, 0.3)
     new_obs = np.random.default_rng(0).normal(size=(4, 4)).astype(np.float32)
     terminal = np.random.default_rng(1).normal(size=(2, 4)).astype(np.float32)
-    acting, stored = model._next_state_logits(new_obs, terminal, [1, 3])
+    acting, stored = next_state_logits(model._logits_of, new_obs, terminal, [1, 3])
     with th.no_grad():
         direct_new = model.policy.logits(th.as_tensor(new_obs))
         direct_final = model.policy.logits(th.as_tensor(terminal))
     assert th.allclose(acting, direct_new, atol=1e-5)
     assert th.allclose(stored[[0, 2]], direct_new[[0, 2]], atol=1e-5)
     assert th.allclose(stored[[1, 3]], direct_final, atol=1e-5)
+
+
+# -- a policy update is atomic; a refused file changes nothing (issue 22) ---------------------------------------
+def model_with_data(**kwargs) -> StaQ:
+    return StaQ("MlpPolicy", "CartPole-v1", seed=0, **{**FAST, **kwargs}).learn(650)
+
+
+def state_of(model: StaQ) -> dict[str, th.Tensor]:
+    return {**params(model), "cache": model.replay_buffer.next_logits.clone()}
+
+
+def assert_same_state(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None:
+    assert a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a), [k for k in a if not th.equal(a[k], b[k])]
+
+
+def assert_cache_is_the_stack(model: StaQ) -> None:
+    from test_buffers import assert_cache_exact
+
+    assert_cache_exact(model)
+
+
+@pytest.mark.parametrize("failure", ["sigint", "error"])
+def test_an_interrupt_or_error_during_the_refresh_leaves_stack_and_cache_as_they_were(failure):
+    """A real SIGINT (Ctrl-C) between refresh chunks, or an exception: nothing of the update is applied."""
+    import os
+    import signal
+
+    model = model_with_data()
+    before, updates = state_of(model), model._n_policy_updates
+    buffer = model.replay_buffer
+    chunks = buffer._stored_next_observation_chunks
+
+    def interrupted(env, chunk_size):
+        for k, chunk in enumerate(chunks(env, 128)):  # several chunks
+            if k == 2:
+                if failure == "sigint":
+                    os.kill(os.getpid(), signal.SIGINT)
+                else:
+                    raise MemoryError("no memory left")
+            yield chunk
+
+    buffer._stored_next_observation_chunks = interrupted
+    with pytest.raises(KeyboardInterrupt if failure == "sigint" else MemoryError):
+        model._policy_update()
+    del buffer._stored_next_observation_chunks
+    assert_same_state(state_of(model), before)
+    assert model._n_policy_updates == updates and len(model.actor) == 4
+    assert_cache_is_the_stack(model)
+    model.learn(300, reset_num_timesteps=False)  # and it goes on
+    assert model._n_policy_updates == updates + 3
+    assert_cache_is_the_stack(model)
+
+
+def test_an_interrupt_during_the_commit_is_delivered_after_it():
+    import os
+    import signal
+
+    model = model_with_data()
+    updates = model._n_policy_updates
+    commit = model.actor.commit
+
+    def commit_with_sigint(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)  # arrives while the stack is being written
+        return commit(*args, **kwargs)
+
+    model.actor.commit = commit_with_sigint
+    with pytest.raises(KeyboardInterrupt):
+        model._policy_update()
+    del model.actor.commit
+    assert model._n_policy_updates == updates + 1  # the whole update was applied, then the interrupt raised
+    assert_cache_is_the_stack(model)
+
+
+def test_a_refused_set_parameters_leaves_every_tensor_bit_identical(tmp_path):
+    small = model_with_data(memory_size=3)
+    small.save(tmp_path / "m3")
+    other_arch = model_with_data(memory_size=5, policy_kwargs=dict(net_arch=[16, 16]))
+    other_arch.save(tmp_path / "arch")
+    model = model_with_data(memory_size=5)
+    before = state_of(model)
+    optimizer = {k: v for k, v in model.policy.optimizer.state_dict()["state"][0].items()}
+    with pytest.raises(ValueError, match=r"memory_size=5 is invalid for this file: its stack has memory_size=3"):
+        model.set_parameters(str(tmp_path / "m3.zip"))
+    with pytest.raises(ValueError, match=r"has shape \(5, 4, 16\) in the file, this stack.s is \(5, 4, 32\)"):
+        model.set_parameters(str(tmp_path / "arch.zip"))
+    assert_same_state(state_of(model), before)
+    after = model.policy.optimizer.state_dict()["state"][0]
+    assert all(th.equal(after[k], v) for k, v in optimizer.items() if isinstance(v, th.Tensor))
+    assert len(model.actor) == 5
+    assert_cache_is_the_stack(model)
+
+
+def test_set_parameters_of_another_run_rebuilds_the_cache(tmp_path):
+    donor = StaQ("MlpPolicy", "CartPole-v1", seed=1, **FAST).learn(850)
+    donor.save(tmp_path / "donor")
+    model = model_with_data()
+    model.set_parameters(str(tmp_path / "donor.zip"))
+    assert_same_params(params(model), params(donor))
+    assert_cache_is_the_stack(model)  # the cached logits are those of the loaded stack
+
+
+def test_a_replay_buffer_saved_with_another_stack_gets_its_logits_rebuilt(tmp_path):
+    model = model_with_data()
+    model.save_replay_buffer(tmp_path / "early")
+    model.learn(300, reset_num_timesteps=False)  # three more policy updates
+    model.load_replay_buffer(tmp_path / "early")
+    assert_cache_is_the_stack(model)
+
+
+# -- VecNormalize (issue 21) --------------------------------------------------------------------------------------
+def test_frozen_vecnormalize_statistics_keep_the_cache_exact_and_a_change_rebuilds_it():
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=1, seed=0), norm_reward=False)
+    with pytest.warns(UserWarning, match="statistics that move at every step"):
+        model = StaQ("MlpPolicy", env, seed=0, **FAST).learn(400)  # live statistics first
+    env.training = False  # then frozen
+    model.learn(700, reset_num_timesteps=False)
+    assert model._cache_statistics == observation_statistics(env) != "live"
+    assert_vecnormalized_cache_exact(model, env)
+    env.obs_rms.mean += 0.5  # the user changes the statistics between two learn() calls
+    model.learn(300, reset_num_timesteps=False)
+    assert_vecnormalized_cache_exact(model, env)
+
+
+def assert_vecnormalized_cache_exact(model: StaQ, env) -> None:
+    from rounding import assert_within, stack_reference
+    from test_policies import n_updates_bound
+
+    from staq_sb3.policies import PreprocessedQNet
+
+    buffer = model.replay_buffer
+    obs = th.as_tensor(env.normalize_obs(buffer.stored_next_observations()[:, 0]))
+    _, xi_ref, _, _ = stack_reference(model.actor, PreprocessedQNet(model.q_net), model.policy.preprocess(obs))
+    assert float(xi_ref.abs().max()) > 0.1
+    assert_within(buffer.next_logits[: buffer.size(), 0], xi_ref, n_updates_bound(model, obs), "cache")
+
+
+def test_live_vecnormalize_statistics_make_every_target_use_the_stack_itself():
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=1, seed=0))
+    model = StaQ("MlpPolicy", env, seed=0, **FAST)
+    seen = []
+    td_target = model._td_target
+
+    def recording(data, next_logits, tau, u):
+        with th.no_grad():
+            seen.append(float((next_logits - model.policy.logits(data.next_observations)).abs().max()))
+        return td_target(data, next_logits, tau, u)
+
+    model._td_target = recording
+    with pytest.warns(UserWarning, match="computed from the stack"):
+        model.learn(650)
+    assert model._n_policy_updates == 6 and len(seen) == model._n_updates
+    assert max(seen) == 0.0  # the very logits of the stack on the sampled (normalised) next states

@@ -30,7 +30,7 @@ def tasks():
 class Probe(BaseCallback):
     def _on_step(self):
         if self.n_calls == 300:
-            worker = self.model._worker.submit(th.get_num_threads).result()
+            worker = self.model._acting.worker.submit(th.get_num_threads).result()
             self.seen = dict(main_inside=th.get_num_threads(), worker=worker)
         return True
 

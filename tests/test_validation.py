@@ -34,7 +34,6 @@ COMMON_BAD = [
     ("train_freq", "1"),
     ("train_freq", (1, "epoch")),
     ("train_freq", (True, "step")),
-    ("gradient_steps", 0),
     ("gradient_steps", -2),
     ("gradient_steps", 1.0),
     ("optimize_memory_usage", 1),
@@ -72,6 +71,8 @@ STAQ_BAD = [
     ("target_update_interval", 0),
     ("weight_correction", 1),
     ("target_estimate", "mc"),
+    ("stack_dtype", "float64"),
+    ("stack_dtype", "half"),
     ("max_grad_norm", "x"),
     ("max_grad_norm", 0.0),
     ("max_grad_norm", INF),
@@ -143,6 +144,14 @@ def test_schedules_and_optional_values_are_accepted():
     model = StaQ("MlpPolicy", "CartPole-v1", learning_rate=lambda progress: 1e-3 * progress, seed=0, max_grad_norm=None)
     assert model.lr_schedule(1.0) == pytest.approx(1e-3)
     MDQN("MlpPolicy", "CartPole-v1", learning_rate=lambda progress: 1e-3, gradient_steps=-1, train_freq=(1, "episode"))
+
+
+@pytest.mark.parametrize("algo", [StaQ, MDQN])
+def test_gradient_steps_zero_collects_without_training_as_in_sb3(algo):
+    """SB3's meaning (its own tests use it): collect, take no gradient step."""
+    kwargs = {"learning_starts": 10, "buffer_size": 100, "policy_update_interval": 20} if algo is StaQ else {}
+    model = algo("MlpPolicy", "CartPole-v1", gradient_steps=0, seed=0, **kwargs).learn(60)
+    assert model._n_updates == 0 and model.replay_buffer.size() == 60
 
 
 @pytest.mark.parametrize(("algo", "rules"), [(StaQ, STAQ_ARGUMENTS), (MDQN, MDQN_ARGUMENTS)])

@@ -334,25 +334,36 @@ def test_the_staq_sampler_clamps_policy_update_interval_so_every_trial_updates_i
     full = _intervals({"n_timesteps": 50_000, "learning_starts": 1000})  # room for the paper's range
     assert all(1000 <= i <= 10_000 for i in full) and max(full) > 4000
     assert max(_intervals({})) > 4000  # no budget known (a hand-written Optuna loop): the paper's range
-    for budget in ({"n_timesteps": 1000, "learning_starts": 1000}, {"n_timesteps": 1000}):  # default 1000
-        with pytest.raises(ValueError, match=r"n_timesteps=1000 is invalid: .*learning_starts=1000"):
-            _intervals(budget, n=1)
+    for budget in ({"n_timesteps": 1000, "learning_starts": 1000}, {"n_timesteps": 100}):  # default 1000
+        # a smoke run (RL-Zoo's own tests: -n 100): sampled as usual, with a loud warning (issue 22)
+        with pytest.warns(UserWarning, match=r"NO TRIAL WILL UPDATE ITS POLICY: .*learning_starts=1000"):
+            assert all(1000 <= i <= 10_000 for i in _intervals(budget, n=2))
 
 
-def test_rl_zoo_objective_tells_the_staq_sampler_its_budget(tmp_path: Path) -> None:
+def test_rl_zoo_objective_tells_the_staq_sampler_its_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import optuna
 
     from staq_sb3 import zoo
 
     zoo.register()
-    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3 import exp_manager
 
-    manager = ExperimentManager(argparse.Namespace(), "staq", "CartPole-v1", str(tmp_path), n_timesteps=1000)
+    class Sampled(Exception):
+        pass
+
+    def stop(**kwargs):  # the objective builds the model right after sampling: stop there
+        raise Sampled(kwargs)
+
+    monkeypatch.setitem(exp_manager.ALGOS, "staq", stop)
+    manager = exp_manager.ExperimentManager(
+        argparse.Namespace(), "staq", "CartPole-v1", str(tmp_path), n_timesteps=3000
+    )
     manager._hyperparams = {"learning_starts": 1000}  # what setup_experiment leaves from the yml
     trial = optuna.create_study().ask()
-    with pytest.raises(ValueError, match=r"n_timesteps=1000 is invalid"):  # before any env is built
+    with pytest.warns(UserWarning, match=r"sampled in \[1000, 2000\]"), pytest.raises(Sampled) as sampled:
         manager.objective(trial)
-    assert trial.user_attrs == {"n_timesteps": 1000, "learning_starts": 1000}
+    assert trial.user_attrs["n_timesteps"] == 3000 and trial.user_attrs["learning_starts"] == 1000
+    assert 1000 <= sampled.value.args[0]["policy_update_interval"] <= 2000
 
 
 @pytest.fixture
