@@ -121,13 +121,13 @@ class DiscretizedActionWrapper(gym.ActionWrapper):
     Discrete action ``k`` is row ``k`` of :attr:`unit_actions` (a vector of ``[-1, 1]^d``), mapped
     affinely onto the env's bounds: ``low + (u + 1) / 2 * (high - low)``.
 
-    ===============  ==========================================  ==========================
-    index ``k``      vector ``u`` of ``[-1, 1]^d``               sent to the env
-    ===============  ==========================================  ==========================
-    ``0``            all zeros                                   ``(low + high) / 2``
-    ``1 + 2i``       ``+1`` on coordinate ``i``, zeros elsewhere ``high[i]`` on ``i``, mid elsewhere
-    ``2 + 2i``       ``-1`` on coordinate ``i``, zeros elsewhere ``low[i]`` on ``i``, mid elsewhere
-    ===============  ==========================================  ==========================
+    ===============  ===========================================  ====================================
+    index ``k``      vector ``u`` of ``[-1, 1]^d``                sent to the env
+    ===============  ===========================================  ====================================
+    ``0``            all zeros                                    ``(low + high) / 2``
+    ``1 + 2i``       ``+1`` on coordinate ``i``, zeros elsewhere  ``high[i]`` on ``i``, mid elsewhere
+    ``2 + 2i``       ``-1`` on coordinate ``i``, zeros elsewhere  ``low[i]`` on ``i``, mid elsewhere
+    ===============  ===========================================  ====================================
 
     For the MuJoCo envs of the paper (symmetric bounds) "mid" is 0, i.e. the zero torque.
 
