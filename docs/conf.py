@@ -33,7 +33,7 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.autosummary",
     "sphinx.ext.viewcode",
-    "results_table",  # docs/_ext/results_table.py: benchmark tables read from benchmark/results/
+    "benchmark_tables",  # docs/_ext/benchmark_tables.py: tables read from benchmark/ when the docs are built
 ]
 templates_path: list[str] = []
 exclude_patterns = ["_build", "README-proposed.md", "Thumbs.db", ".DS_Store"]
