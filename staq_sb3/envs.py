@@ -50,11 +50,15 @@ PAPER_TIME_LIMIT: int = 5000
 """Episode cap (environment steps) enforced in every environment of the paper (App. H)."""
 
 EnvFamily = Literal["classic", "mujoco", "minatar"]
+"""The three families of the paper's suite (:func:`env_family`)."""
 
 CLASSIC_ENVS: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
+"""The classic-control ids of the paper's suite (Gymnasium's own; LunarLander is v2 in the paper)."""
 _MUJOCO_NAMES: tuple[str, ...] = ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid")
 MUJOCO_ENVS: tuple[str, ...] = tuple(f"Discrete{name}-v4" for name in _MUJOCO_NAMES)
+"""The discretised MuJoCo ids of the paper's suite (v4, the paper's version), registered by :func:`register_envs`."""
 MUJOCO_V5_ENVS: tuple[str, ...] = tuple(f"Discrete{name}-v5" for name in _MUJOCO_NAMES)
+"""The same on Gymnasium's maintained v5 MuJoCo envs."""
 # Gymnasium-style name -> minatar's game name.
 _MINATAR_GAMES: dict[str, str] = {
     "Asterix": "asterix",
@@ -64,6 +68,7 @@ _MINATAR_GAMES: dict[str, str] = {
     "SpaceInvaders": "space_invaders",
 }
 MINATAR_ENVS: tuple[str, ...] = tuple(f"MinAtar/{name}-v1" for name in _MINATAR_GAMES)
+"""The MinAtar ids of the paper's suite, registered by :func:`register_envs` with the 5000-step limit."""
 
 PAPER_ENVS: tuple[str, ...] = CLASSIC_ENVS + MUJOCO_ENVS + MINATAR_ENVS
 """The 14 env ids of the paper's suite, in the paper's order (Table 2), as registered here."""

@@ -99,6 +99,7 @@ class EPMDResult:
 
 
 def softmax(xi: np.ndarray) -> np.ndarray:
+    """Row-wise softmax of tabular logits ``xi`` ``(S, A)``: the policy ``pi = softmax(xi)``."""
     z = np.exp(xi - xi.max(axis=1, keepdims=True))
     return z / z.sum(axis=1, keepdims=True)
 

@@ -117,6 +117,8 @@ def boolean(*, optional: bool = False, note: str = "") -> Rule:
 
 
 def one_of(*options: str) -> Rule:
+    """One of the strings ``options`` (a builtin that the RL-Zoo made of an unquoted value gets the quoting to use)."""
+
     def rule(name: str, value: Any) -> Any:
         if not isinstance(value, str) or value not in options:
             allowed = f"expected one of {options}"
@@ -149,6 +151,8 @@ def train_freq(name: str, value: Any) -> Any:
 
 
 def instance_of(types: type | tuple[type, ...], description: str, *, optional: bool = True) -> Rule:
+    """An instance of ``types``, named ``description`` in the message; ``optional``: also None."""
+
     def rule(name: str, value: Any) -> Any:
         if (value is None and optional) or (value is not None and isinstance(value, types)):
             return value

@@ -337,12 +337,7 @@ def test_the_api_reference_documents_every_public_name(built_docs: Path) -> None
 
     documented = _inventory(built_docs)
     missing = []
-    for name in staq_sb3.__all__:
-        obj = getattr(staq_sb3, name)
-        real = f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', '')}"
-        if f"staq_sb3.{name}" not in documented and real not in documented:
-            missing.append(f"staq_sb3.{name}")
-    for module_name in _public_modules():
+    for module_name in _public_modules():  # staq_sb3 first: its __all__
         module = importlib.import_module(module_name)
         if module_name not in documented:
             missing.append(module_name)
@@ -358,7 +353,9 @@ def test_the_api_reference_documents_every_public_name(built_docs: Path) -> None
         for name in public:
             obj = getattr(module, name)
             exported = name in staq_sb3.__all__ and getattr(staq_sb3, name) is obj
-            if f"{module_name}.{name}" not in documented and not (exported and f"staq_sb3.{name}" in documented):
+            real = f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', '')}"
+            names = {f"{module_name}.{name}", real} | ({f"staq_sb3.{name}"} if exported else set())
+            if not names & documented:
                 missing.append(f"{module_name}.{name}")
     assert not missing, f"public names missing from the API reference: {missing}"
 
@@ -455,7 +452,9 @@ def _recurrent(algo: type[BaseAlgorithm]) -> None:
 
 FEATURES: dict[str, Callable[[type[BaseAlgorithm]], Any]] = {
     "Recurrent policies": _recurrent,
-    "Multi processing": lambda algo: learn_and_predict(algo, SubprocVecEnv([_make_env(BOX)] * 2), gradient_steps=-1),
+    "Multi processing": lambda algo: learn_and_predict(
+        algo, SubprocVecEnv([_make_env(BOX)] * 2, start_method="fork"), gradient_steps=-1
+    ),
     "Vectorized environments (``n_envs > 1``)": lambda algo: learn_and_predict(
         algo, DummyVecEnv([_make_env(BOX)] * 3), gradient_steps=-1
     ),

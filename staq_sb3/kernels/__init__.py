@@ -79,6 +79,7 @@ def vector_isa() -> str | None:
 
 
 def cache_dir() -> Path:
+    """Where the compiled kernel is cached: ``$STAQ_SB3_CACHE``, default ``~/.cache/staq_sb3``."""
     return Path(os.environ.get("STAQ_SB3_CACHE", Path.home() / ".cache" / "staq_sb3"))
 
 
