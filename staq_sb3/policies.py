@@ -46,7 +46,7 @@ class PreprocessedQNet(nn.Module):
 
 
 class StaQPolicy(BasePolicy):
-    """Policy of StaQ (SPEC Sec. 3-5).
+    """Policy of StaQ (SPEC Sections 3-5).
 
     - ``q_net``: the online critic, SB3's DQN ``QNetwork`` (features extractor + MLP head) built by
       :meth:`make_q_net`, last layer zero-initialised so the first critic outputs exactly 0.

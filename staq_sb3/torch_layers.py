@@ -9,7 +9,7 @@ from torch import nn
 
 
 class MinAtarCNN(BaseFeaturesExtractor):
-    """The network body of the MinAtar paper (Young & Tian, 2019, Sec. 4): one 3x3 convolution with 16
+    """The network body of the MinAtar paper (Young & Tian, 2019, Section 4): one 3x3 convolution with 16
     channels (stride 1, no padding), ReLU, then a fully connected layer of ``features_dim`` units, ReLU.
 
     With the head SB3's ``QNetwork`` adds (``net_arch=[]``: one linear layer to the actions) it is the
