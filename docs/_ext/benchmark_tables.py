@@ -77,7 +77,7 @@ class ResultsTable(SphinxDirective):
                 raise self.error(f"results-table: {path} has no row for env {env!r} and algos {algos}")
         seeds = sorted({by_cell[key]["n_seeds"] for key in by_cell if key[0] in envs and key[1] in algos})
         caption = self.options.get("caption", f"Final return, mean ± std over {'/'.join(seeds)} seeds")
-        lines = [f".. list-table:: {caption}", "   :header-rows: 1", ""]
+        lines = [f".. list-table:: {caption}", "   :header-rows: 1", "   :widths: auto", ""]
         lines.append("   * - env")
         lines += [f"     - {NAMES.get(algo, algo)}" for algo in algos]
         for env in envs:
@@ -119,7 +119,7 @@ class MarkdownTable(SphinxDirective):
             raise self.error(f"markdown-table: {path} has no table {index}")
         header, *rows = tables[index - 1]
         caption = _inline_markdown(lines[0].strip()) if lines and not lines[0].startswith("|") else ""
-        out = [f".. list-table:: {caption}", "   :header-rows: 1", ""]
+        out = [f".. list-table:: {caption}", "   :header-rows: 1", "   :widths: auto", ""]
         for row in [header, *rows]:
             if len(row) != len(header):
                 raise self.error(f"markdown-table: {path}, table {index}: a row of {len(row)} cells, not {len(header)}")
@@ -145,7 +145,12 @@ class BenchmarkPresets(SphinxDirective):
     def run(self) -> list[nodes.Node]:
         from benchmark.presets import PRESETS  # the repository root is on sys.path (conf.py)
 
-        lines = [".. list-table:: Presets of ``python -m benchmark.run --preset NAME``", "   :header-rows: 1", ""]
+        lines = [
+            ".. list-table:: Presets of ``python -m benchmark.run --preset NAME``",
+            "   :header-rows: 1",
+            "   :widths: auto",
+            "",
+        ]
         lines += ["   * - preset", "     - grid", "     - budget", "     - overrides of ``hyperparams/``"]
         for name, preset in PRESETS.items():
             grid = (
