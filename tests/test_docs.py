@@ -12,7 +12,9 @@
   set-up commands (``pip``, ``venv``, ``ray start``) are listed, not run. A command of no known kind fails.
   The RL-Zoo commands also run end to end with the capped budget (``--runslow``).
 - Every cell of the "Can I use?" tables is tried; the logger keys that the pages list are the keys the
-  algorithms record.
+  algorithms record; the StaQ page's Hyperparameters table lists every argument StaQ adds to SB3's, with its
+  default.
+- ``docs/README-proposed.md`` keeps README.md's two commands, and its links resolve from the repository root.
 """
 
 from __future__ import annotations
@@ -106,7 +108,12 @@ def _markdown_blocks(path: Path) -> list[Block]:
     return blocks
 
 
-DOC_FILES = [*sorted(DOCS.rglob("*.rst")), ROOT / "README.md", DOCS / "README-proposed.md"]
+PROPOSED_README = DOCS / "README-proposed.md"  # until it replaces README.md
+DOC_FILES = [
+    *sorted(DOCS.rglob("*.rst")),
+    ROOT / "README.md",
+    *([PROPOSED_README] if PROPOSED_README.is_file() else []),
+]
 BLOCKS = [block for path in DOC_FILES for block in (_rst_blocks if path.suffix == ".rst" else _markdown_blocks)(path)]
 PYTHON_BLOCKS = [block for block in BLOCKS if block.language == "python"]
 SHELL_BLOCKS = [block for block in BLOCKS if block.language in ("bash", "sh", "shell", "console")]
@@ -538,14 +545,59 @@ def test_the_documented_train_keys_are_the_recorded_ones(algo: type[BaseAlgorith
     assert documented == recorded
 
 
+# ----------------------------------------------------------------------------------------------- hyperparameters
+def _rst_table_rows(text: str) -> list[list[str]]:
+    """The body rows of the tables in reStructuredText ``text``, as cell texts (docutils parses them)."""
+    from docutils import nodes
+    from docutils.core import publish_doctree
+
+    tree = publish_doctree(text, settings_overrides={"report_level": 5, "halt_level": 5})
+    return [
+        [entry.astext() for entry in row.findall(nodes.entry)]
+        for body in tree.findall(nodes.tbody)
+        for row in body.findall(nodes.row)
+    ]
+
+
+def _default(text: str) -> Any:
+    """A default as the table writes it: ``300``, ``500K``, ``1e-4``, ``True``, ``None (auto)``, a quoted string."""
+    import ast
+
+    text = text.strip().removesuffix(" (auto)")
+    return int(text[:-1]) * 1000 if re.fullmatch(r"\d+K", text) else ast.literal_eval(text)
+
+
+def test_the_hyperparameter_table_lists_every_staq_argument_with_its_default() -> None:
+    import inspect
+
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+    page = PAGES[StaQ].read_text(encoding="utf-8")
+    section = page.split("Hyperparameters\n^^^^^^^^^^^^^^^\n")[1].split("\nLogger keys\n")[0]
+    signature = inspect.signature(StaQ.__init__).parameters
+    listed = set()
+    for names, defaults, _meaning in _rst_table_rows(section):
+        arguments = re.split(r" / |, ", names)
+        values = re.split(r" / |, ", defaults) if len(arguments) > 1 and defaults != "None (auto)" else [defaults]
+        values = values * len(arguments) if len(values) == 1 else values
+        for argument, value in zip(arguments, values, strict=True):
+            assert argument in signature, f"the table lists {argument}, which StaQ does not take"
+            listed.add(argument)
+            if argument != "policy_kwargs":  # the table gives the network it builds, not the None it is passed
+                assert _default(value) == signature[argument].default, f"{argument}: {value} on the page"
+    own = set(signature) - set(inspect.signature(OffPolicyAlgorithm.__init__).parameters) - {"_init_setup_model"}
+    assert len(listed) >= 20 and own <= listed, f"StaQ arguments missing from the table: {sorted(own - listed)}"
+
+
 # ------------------------------------------------------------------------------------------------ the README swap
 def _section(markdown: str, title: str) -> str:
     return markdown.split(f"\n## {title}\n")[1].split("\n## ")[0]
 
 
+@pytest.mark.skipif(not PROPOSED_README.is_file(), reason="docs/README-proposed.md has replaced README.md")
 def test_the_proposed_readme_keeps_the_two_commands_and_its_links_resolve() -> None:
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    proposed = (DOCS / "README-proposed.md").read_text(encoding="utf-8")
+    proposed = PROPOSED_README.read_text(encoding="utf-8")
 
     def commands(markdown: str) -> list[str]:
         return re.findall(r"```bash\n(.*?)```", _section(markdown, "Two commands"), flags=re.DOTALL)
