@@ -50,11 +50,15 @@ PAPER_TIME_LIMIT: int = 5000
 """Episode cap (environment steps) enforced in every environment of the paper (App. H)."""
 
 EnvFamily = Literal["classic", "mujoco", "minatar"]
+"""The three families of the paper's suite (:func:`env_family`)."""
 
 CLASSIC_ENVS: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
+"""The classic-control ids of the paper's suite (Gymnasium's own; LunarLander is v2 in the paper)."""
 _MUJOCO_NAMES: tuple[str, ...] = ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid")
 MUJOCO_ENVS: tuple[str, ...] = tuple(f"Discrete{name}-v4" for name in _MUJOCO_NAMES)
+"""The discretised MuJoCo ids of the paper's suite (v4, the paper's version), registered by :func:`register_envs`."""
 MUJOCO_V5_ENVS: tuple[str, ...] = tuple(f"Discrete{name}-v5" for name in _MUJOCO_NAMES)
+"""The same on Gymnasium's maintained v5 MuJoCo envs."""
 # Gymnasium-style name -> minatar's game name.
 _MINATAR_GAMES: dict[str, str] = {
     "Asterix": "asterix",
@@ -64,6 +68,7 @@ _MINATAR_GAMES: dict[str, str] = {
     "SpaceInvaders": "space_invaders",
 }
 MINATAR_ENVS: tuple[str, ...] = tuple(f"MinAtar/{name}-v1" for name in _MINATAR_GAMES)
+"""The MinAtar ids of the paper's suite, registered by :func:`register_envs` with the 5000-step limit."""
 
 PAPER_ENVS: tuple[str, ...] = CLASSIC_ENVS + MUJOCO_ENVS + MINATAR_ENVS
 """The 14 env ids of the paper's suite, in the paper's order (Table 2), as registered here."""
@@ -121,13 +126,13 @@ class DiscretizedActionWrapper(gym.ActionWrapper):
     Discrete action ``k`` is row ``k`` of :attr:`unit_actions` (a vector of ``[-1, 1]^d``), mapped
     affinely onto the env's bounds: ``low + (u + 1) / 2 * (high - low)``.
 
-    ===============  ==========================================  ==========================
-    index ``k``      vector ``u`` of ``[-1, 1]^d``               sent to the env
-    ===============  ==========================================  ==========================
-    ``0``            all zeros                                   ``(low + high) / 2``
-    ``1 + 2i``       ``+1`` on coordinate ``i``, zeros elsewhere ``high[i]`` on ``i``, mid elsewhere
-    ``2 + 2i``       ``-1`` on coordinate ``i``, zeros elsewhere ``low[i]`` on ``i``, mid elsewhere
-    ===============  ==========================================  ==========================
+    ===============  ===========================================  ====================================
+    index ``k``      vector ``u`` of ``[-1, 1]^d``                sent to the env
+    ===============  ===========================================  ====================================
+    ``0``            all zeros                                    ``(low + high) / 2``
+    ``1 + 2i``       ``+1`` on coordinate ``i``, zeros elsewhere  ``high[i]`` on ``i``, mid elsewhere
+    ``2 + 2i``       ``-1`` on coordinate ``i``, zeros elsewhere  ``low[i]`` on ``i``, mid elsewhere
+    ===============  ===========================================  ====================================
 
     For the MuJoCo envs of the paper (symmetric bounds) "mid" is 0, i.e. the zero torque.
 
