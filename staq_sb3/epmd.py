@@ -1,7 +1,7 @@
 """The finite-memory EPMD policy update (SPEC Sec. 2 and 7), written once.
 
 Everything that changes the policy goes through :func:`policy_update`: the stacked actor
-(:class:`staq_sb3.stacked.StackedQNet`), the replay buffer's cache of next-state logits
+(:class:`staq_sb3.stacked.QStack`), the replay buffer's cache of next-state logits
 (:class:`staq_sb3.buffers.LogitsReplayBuffer`) and the tabular EPMD of :mod:`staq_sb3.theory`.
 
 The policy is ``pi(a|s) = softmax(xi(s))_a`` with logits ``xi(s) = sum_j w_j Q_j(s)``.

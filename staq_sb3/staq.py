@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import pathlib
-import time
-import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -14,20 +12,17 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
+from staq_sb3.cache import CacheUpkeep
 from staq_sb3.envs import check_atari_available
 from staq_sb3.epmd import entropy_weight
 from staq_sb3.guards import (
     DataGuards,
     ObservationStatistics,
     check_observation,
-    check_optimizer_state,
-    observation_statistics,
-    restored_on_error,
 )
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack, TwinTargets
@@ -51,7 +46,7 @@ def sample_actions(probs: th.Tensor, u: th.Tensor) -> th.Tensor:
     return (probs.cumsum(dim=1) < u).sum(dim=1, keepdim=True).clamp_(max=probs.shape[1] - 1)
 
 
-class CriticLog:
+class _CriticLog:
     """The critic's loss and ``Q(s, a)`` since the last log dump, accumulated on the device (one read per dump)."""
 
     def __init__(self) -> None:
@@ -76,7 +71,7 @@ class CriticLog:
         self.__init__()  # type: ignore[misc]
 
 
-class StaQ(DataGuards, OffPolicyAlgorithm):
+class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
     """StaQ (finite-memory entropy-regularised Policy Mirror Descent with a stack of Q-networks).
 
     The policy is ``pi_k = softmax(xi_k)`` with ``xi_k = sum_j w_j Q_j`` over the last ``M`` critics
@@ -240,7 +235,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         self._next_policy_update = learning_starts + policy_update_interval
         self._cache_statistics: ObservationStatistics = None  # what the cached logits were computed under
         self._acting = ActingPipeline()  # the worker thread and what it computes (not saved)
-        self._critic_log = CriticLog()  # since the last log dump (not saved)
+        self._critic_log = _CriticLog()  # since the last log dump (not saved)
         if _init_setup_model:
             self._setup_model()
 
@@ -371,8 +366,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     def _minibatches(self, n: int, batch_size: int, tau: float) -> Any:
         """``n`` minibatches and their TD targets (the acting pipeline gathers them, ahead where it may)."""
         buffer, env = self.replay_buffer, self._vec_normalize_env
-        statistics = observation_statistics(env)
-        cached = statistics != "live" and statistics == self._cache_statistics  # else xi(s') from the stack itself
+        cached = self._cache_is_current()  # else xi(s') from the stack itself
         start = self._n_updates
 
         def draw() -> tuple[tuple[np.ndarray, np.ndarray], th.Tensor | None]:
@@ -428,8 +422,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
         plan = self.actor.plan(tau=tau, eta=self.kl_weight, weight_correction=self.weight_correction)
         staged = self.actor.stage(self.q_net)  # Q^k as the stack will hold it
-        statistics = observation_statistics(self._vec_normalize_env)
-        incremental = statistics == self._cache_statistics and statistics != "live"
+        incremental = self._cache_is_current()
         rows = self._diagnostic_rows()
         before = self.replay_buffer.next_logits[rows] if incremental else None
         logits = None
@@ -469,28 +462,6 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
         rows = np.random.randint(0, size, n), np.random.randint(0, n_envs, n)
         return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 
-    @th.no_grad()
-    def _rebuild_cache(self) -> None:
-        """Recompute every cached logit from the stack (the paper's full recompute: ``size * n_envs * M`` network
-        evaluations), for the observation statistics of now; while they move at every step (VecNormalize in
-        training mode), the cache is not used and not rebuilt."""
-        statistics = observation_statistics(self._vec_normalize_env)
-        if statistics == "live" or self.replay_buffer is None:
-            self._cache_statistics = statistics
-            return
-        start = time.perf_counter()
-        rows_per_pass = max(16, 2**16 // max(1, len(self.actor)))  # bounds the activations of M networks
-        logits = self.replay_buffer.recomputed_logits(
-            lambda obs: self.policy.logits(obs), env=self._vec_normalize_env, chunk_size=rows_per_pass
-        )
-        self.replay_buffer.next_logits = logits
-        self._cache_statistics = statistics
-        self.replay_buffer.stamp = self._stack_stamp()
-        if self.verbose >= 1 and self.replay_buffer.size() > 0:
-            print(
-                f"StaQ: rebuilt the logits of {self.replay_buffer.size()} replay rows in {time.perf_counter() - start:.1f} s"
-            )
-
     def dump_logs(self) -> None:
         """SB3's ``dump_logs``, with, since the previous dump: ``train/loss`` the mean critic loss,
         ``train/q_mean`` the mean of ``Q(s, a)`` over the minibatches, ``train/q_max`` the largest ``Q(s, a)``
@@ -511,19 +482,7 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
             self._iteration_start = 0
             self._next_policy_update = self.learning_starts + self.policy_update_interval
         self._acting.forget()  # the environment may be reset
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        statistics = observation_statistics(self._vec_normalize_env)
-        if statistics == "live":
-            warnings.warn(
-                "VecNormalize normalises observations with statistics that move at every step (training=True): "
-                "StaQ's cache of replay logits cannot follow them exactly, so every minibatch's next-state logits "
-                "are computed from the stack (M network evaluations per sampled state, SPEC Sec. 7). To keep the "
-                "cache, freeze the statistics (env.training = False) or use VecNormalize(norm_obs=False)",
-                stacklevel=3,
-            )
-        if statistics != self._cache_statistics:
-            self._rebuild_cache()
-        return result
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     def learn(
         self: SelfStaQ,
@@ -566,51 +525,10 @@ class StaQ(DataGuards, OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
-    def set_parameters(
-        self, load_path_or_dict: str | pathlib.Path | dict[str, Any], exact_match: bool = True, device: Any = "auto"
-    ) -> None:
-        """SB3's ``set_parameters``, all or nothing: every tensor and the stacks' state are checked before anything
-        is written (a refused file raises ``ValueError`` and changes nothing), and the cached replay logits are
-        rebuilt for the stack that was loaded."""
-        if isinstance(load_path_or_dict, dict):
-            params = dict(load_path_or_dict)
-        else:
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
-        if "policy" in params:
-            params["policy"] = self.policy.check_state_dict(params["policy"], strict=exact_match)
-        if "policy.optimizer" in params:
-            check_optimizer_state(self.policy.optimizer, params["policy.optimizer"])
-        with restored_on_error(self.policy, self.policy.optimizer):
-            super().set_parameters(params, exact_match=exact_match, device=device)
-        self._acting.forget()
-        if self.replay_buffer is not None and self.replay_buffer.size() > 0:
-            self._rebuild_cache()
-
-    def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer`` after checking that the buffer fits (:class:`~staq_sb3.guards.DataGuards`);
-        the cached logits move to this model's device, and are rebuilt if they were saved for another stack."""
-        super().load_replay_buffer(path, truncate_last_traj)
-        self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.device)
-        if getattr(self.replay_buffer, "stamp", None) != self._stack_stamp():
-            self._rebuild_cache()
-
-    def save_replay_buffer(self, path: str | pathlib.Path | Any) -> None:
-        self._acting.join()
-        if self.replay_buffer is not None:
-            self.replay_buffer.stamp = self._stack_stamp()  # which stack its logits belong to
-        super().save_replay_buffer(path)
-
-    def _stack_stamp(self) -> tuple[int, int, float]:
-        """Tells stacks apart: the policy updates made, the networks held, a checksum of the newest one."""
-        if len(self.actor) == 0:
-            return self._n_policy_updates, 0, 0.0
-        newest = next(iter(self.actor.stored(slice(self.actor.newest_slot, self.actor.newest_slot + 1)).values()))
-        return self._n_policy_updates, len(self.actor), float(newest.double().sum())
-
     @classmethod
     def load(cls: type[SelfStaQ], path: str | pathlib.Path | Any, env: GymEnv | None = None, **kwargs: Any) -> SelfStaQ:  # type: ignore[override]
         """SB3's ``load`` (:meth:`DataGuards.load <staq_sb3.guards.DataGuards.load>`: the file and every keyword
         override checked first); the loaded model's replay cache is rebuilt at its next ``learn()`` if needed."""
         model = super().load(path, env=env, **kwargs)
-        model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), CriticLog(), None
+        model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), _CriticLog(), None
         return model
