@@ -6,6 +6,9 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
 
 1. acting forward (batch 1 and 8, full stack) / memory-bandwidth floor, where the floor is the
    stack's weight bytes read by ``tensor.sum()`` on a buffer of the same size, timed in this run;
+1b. ``kernel``: the native kernel alone on stacked ``(M, in, out)`` tensors of float32, float16 and
+   bfloat16 weights (issue 25), CartPole-sized (4-256-256-2) and Hopper-sized nets, batch 1 and 8:
+   each acting time / the time to read that stack's bytes (weights and biases) once, side by side;
 2. policy update + logits-cache refresh of a full 50K buffer: M = 300 / M = 1;
 3. steady-state ``learn()`` throughput (full stack, full 50K replay buffer), paper settings, one gradient
    step of batch 256 per environment step: StaQ (M = 300 and M = 1) / SB3 DQN with the same network,
@@ -32,6 +35,7 @@ slows both. Nothing here is a unit test: read the ratios, not the seconds.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -109,6 +113,13 @@ def device_sync(device: th.device) -> Callable[[], None]:
     return th.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
 
+def bandwidth_floor(n_bytes: int, device: th.device) -> Callable[[], Any]:
+    """A call that reads ``n_bytes`` once (``sum()`` of a float32 buffer of that size): the memory-bandwidth
+    floor of anything that must read that many bytes."""
+    buffer = th.randn(n_bytes // 4, device=device)
+    return buffer.sum
+
+
 def fill_stack(stack: QStack, q_net: th.nn.Module) -> None:
     """Push ``q_net`` until ``stack`` is full, each with weight ``1 / M``: the stack as after ``M`` policy
     updates (acting and updates read every slot whatever their values)."""
@@ -127,7 +138,7 @@ def full_stack(memory_size: int, device: th.device) -> StackedQNet:
 def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
     stack = full_stack(300, device)
     n_bytes = sum(t.numel() * t.element_size() for name, t in stack.named_buffers() if name.startswith("weight"))
-    buffer = th.randn(n_bytes // 4, device=device)
+    read = bandwidth_floor(n_bytes, device)
     sync = device_sync(device)
     results = []
     with th.no_grad():
@@ -142,7 +153,7 @@ def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
                 {
                     "forward": lambda: median_time(lambda: stack(x), repeats, sync),
                     "forward_torch": forward_torch,
-                    "read": lambda: median_time(lambda: buffer.sum(), repeats, sync),
+                    "read": lambda: median_time(read, repeats, sync),
                 },
                 rounds=10,  # cheap (about 1 s a round), and the ratio of memory-bound timings is noisy
             )
@@ -160,6 +171,65 @@ def acting_vs_bandwidth(device: th.device, repeats: int) -> list[Result]:
                     f"({n_bytes / times['read'] / 1e9:.1f} GB/s)",
                 )
             )
+    return results
+
+
+# -- 1b. the kernel on half-precision stacks --------------------------------------------------
+KERNEL_NETS = {"CartPole-sized 4-256-256-2": [4, 256, 256, 2], "Hopper-sized 11-256-256-7": [11, 256, 256, 7]}
+KERNEL_DTYPES = (th.float32, th.float16, th.bfloat16)
+
+
+def stacked_layers(sizes: list[int], memory_size: int, dtype: th.dtype) -> list[tuple[th.Tensor, th.Tensor]]:
+    """The kernel's operands for ``memory_size`` MLPs of widths ``sizes``: ``(M, in, out)`` weights and
+    ``(M, out)`` biases of ``dtype``, random (acting reads every slot whatever their values)."""
+    gen = th.Generator().manual_seed(0)
+    return [
+        (
+            (th.randn(memory_size, a, b, generator=gen) / a**0.5).to(dtype),
+            th.randn(memory_size, b, generator=gen).to(dtype),
+        )
+        for a, b in itertools.pairwise(sizes)
+    ]
+
+
+def kernel_acting_dtypes(repeats: int, memory_size: int = 300) -> list[Result]:
+    """``kernels.stack_mlp`` (all layers, ReLU) on float32, float16 and bfloat16 stacks, timed in turn with
+    the reads of a float32 stack's bytes and a half stack's bytes: acting / the read of its own stack's
+    bytes (goal 1.5, as the acting rows), and each half stack's time / the float32 stack's in the detail."""
+    kernel = kernels.load()
+    if kernel is None:
+        print("  (no native kernel here: no kernel rows)", flush=True)
+        return []
+    cpu = th.device("cpu")
+    dtypes = [dtype for dtype in KERNEL_DTYPES if dtype in kernel.dtypes]
+    results = []
+    for net, sizes in KERNEL_NETS.items():
+        stacks = {dtype: stacked_layers(sizes, memory_size, dtype) for dtype in dtypes}
+        n_bytes = {
+            dtype: sum(t.numel() * t.element_size() for layer in stacks[dtype] for t in layer) for dtype in dtypes
+        }
+        reads = {size: bandwidth_floor(size, cpu) for size in set(n_bytes.values())}
+        for batch in (1, 8):
+            x = th.randn(batch, sizes[0])
+            fns: dict[str, Callable[[], float]] = {
+                str(dtype): (lambda layers=layers: median_time(lambda: kernels.stack_mlp(x, layers), repeats))
+                for dtype, layers in stacks.items()
+            }
+            fns.update({f"read {size}": (lambda read=read: median_time(read, repeats)) for size, read in reads.items()})
+            times = interleaved(fns, rounds=10)  # memory-bound timings on a shared machine are noisy
+            for dtype in dtypes:
+                act, read = times[str(dtype)], times[f"read {n_bytes[dtype]}"]
+                name = str(dtype).removeprefix("torch.")
+                results.append(
+                    Result(
+                        f"kernel acting, {net}, batch {batch}, M={memory_size}, {name} / reading its stack",
+                        act / read,
+                        1.5,
+                        "<=",
+                        f"{kernel.isa} kernel {act * 1e3:.2f} ms ({act / times[str(th.float32)]:.2f}x float32); "
+                        f"reading {n_bytes[dtype] / 1e6:.1f} MB {read * 1e3:.2f} ms ({n_bytes[dtype] / read / 1e9:.1f} GB/s)",
+                    )
+                )
     return results
 
 
@@ -597,7 +667,7 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
         policy = conv_policy(kind, memory_size, device)
         n_bytes = sum(t.numel() * t.element_size() for t in policy.actor.buffers())
         raw = memory_size * sum(t.numel() * t.element_size() for t in policy.q_net.state_dict().values())
-        buffer = th.randn(n_bytes // 4, device=device)
+        read = bandwidth_floor(n_bytes, device)
         name = {"minatar": "MinAtar-sized CNN", "nature": "NatureCNN"}[kind]
         results.append(
             Result(
@@ -626,7 +696,7 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
                     {
                         "forward": lambda: forward(True),
                         "vmap": lambda: forward(False),
-                        "read": lambda: median_time(lambda: buffer.sum(), n, sync),
+                        "read": lambda: median_time(read, n, sync),
                     },
                     rounds=3 if kind == "nature" else 10,
                 )
@@ -712,7 +782,7 @@ def machine_description(device: th.device, threads: int) -> str:
     )
 
 
-SECTIONS = ("acting", "update", "learn", "threads", "overlap", "checks", "memory", "gpu", "conv")
+SECTIONS = ("acting", "kernel", "update", "learn", "threads", "overlap", "checks", "memory", "gpu", "conv")
 """What ``--only`` can name; every section but ``conv`` (NatureCNN stacks of ~2 GB) runs by default."""
 
 
@@ -743,6 +813,7 @@ def main(argv: list[str] | None = None) -> None:
     root = str(__import__("pathlib").Path(__file__).resolve().parent.parent)
     steps_run: list[tuple[str, Callable[[], list[Result]]]] = [
         ("acting", lambda: acting_vs_bandwidth(device, repeats)),
+        ("kernel", lambda: kernel_acting_dtypes(repeats) if device.type == "cpu" else []),
         ("update", lambda: policy_update_cost(device, max(3, repeats // 4))),
         ("learn", lambda: learn_throughput(device, steps, rounds)),
         ("threads", lambda: thread_settings(root, steps, rounds) if device.type == "cpu" else []),

@@ -10,6 +10,12 @@ as reported by ``torch.backends.cpu.get_cpu_capability()``), cached under ``$STA
 (default ``~/.cache/staq_sb3``) and called through ``ctypes``, which releases the GIL, so StaQ's
 acting worker thread runs it beside the gradient step.
 
+The weights and biases may be float32, float16 or bfloat16 (:data:`DTYPES`; one dtype for all layers),
+the input and output are float32: half weights are converted to float32 in registers as they are read
+and accumulated as float32 weights are, so acting reads half the bytes and gives exactly what the kernel
+gives on the weights converted to float32. float16 needs F16C on AVX2 CPUs (read from CPUID by the
+compiled library, :attr:`_Kernel.dtypes`); without it, :func:`supports` is False for float16 weights.
+
 Without a compiler, on another architecture, or with ``STAQ_SB3_NATIVE=0``, :func:`load` returns
 None, :func:`supports` is False and the caller uses ``torch.baddbmm``: results agree to float32
 rounding (the tests bound the difference), and a NaN or inf propagates as in torch (the kernel's ReLU
@@ -51,19 +57,25 @@ PREFETCH_AHEAD = _prefetch_setting()
 default 1; 0: hardware prefetch only)."""
 MAX_LAYERS = 16
 """The most linear layers one kernel call takes (``MAX_LAYERS`` in ``stack_mlp.c``)."""
-FLAGS = {"AVX512": ["-mavx512f", "-mfma", "-DSTAQ_AVX512"], "AVX2": ["-mavx2", "-mfma", "-DSTAQ_AVX2"]}
+FLAGS = {"AVX512": ["-mavx512f", "-mfma", "-DSTAQ_AVX512"], "AVX2": ["-mavx2", "-mfma", "-mf16c", "-DSTAQ_AVX2"]}
+DTYPES = {th.float32: 0, th.float16: 1, th.bfloat16: 2}
+"""Weight dtypes the kernel reads, with their code in ``stack_mlp.c`` (``F32``, ``F16``, ``BF16``)."""
 
 
 class _Kernel:
-    """The compiled library for ``isa``; ``fn`` is its ``staq_stack_mlp``."""
+    """The compiled library for ``isa``; ``fn`` is its ``staq_stack_mlp``, ``dtypes`` the weight dtypes it
+    runs on this CPU (float16 on AVX2 only with F16C; AVX-512F converts float16 itself)."""
 
     def __init__(self, path: Path, isa: str) -> None:
         self.isa = isa
-        self.fn = ctypes.CDLL(str(path)).staq_stack_mlp
+        lib = ctypes.CDLL(str(path))
+        self.fn = lib.staq_stack_mlp
         self.fn.restype = ctypes.c_int
         self.fn.argtypes = (
-            [ctypes.c_int] * 3 + [ctypes.c_void_p] * 4 + [ctypes.c_long, ctypes.c_void_p] + [ctypes.c_int] * 2
+            [ctypes.c_int] * 3 + [ctypes.c_void_p] * 4 + [ctypes.c_long, ctypes.c_void_p] + [ctypes.c_int] * 3
         )
+        f16c = isa == "AVX512" or bool(lib.staq_has_f16c())
+        self.dtypes = frozenset(dtype for dtype in DTYPES if dtype != th.float16 or f16c)
 
 
 def vector_isa() -> str | None:
@@ -142,22 +154,28 @@ def native(enabled: bool) -> Iterator[None]:
 
 
 def supports(x: th.Tensor, *weights: th.Tensor) -> bool:
-    """Whether the kernel can run the layers ``weights`` on ``x`` (a kernel is loaded; CPU fp32, no grad)."""
+    """Whether the kernel can run the layers ``weights`` on ``x``: a kernel is loaded, everything on the CPU
+    without grad, ``x`` float32 and the weights of one dtype that the kernel runs on this CPU
+    (float32, bfloat16, and float16 where the CPU converts it: ``load().dtypes``)."""
+    kernel = load() if _enabled else None
     tensors = (x, *weights)
     return (
-        _enabled
-        and load() is not None
-        and all(t.device.type == "cpu" and t.dtype == th.float32 and not t.requires_grad for t in tensors)
+        kernel is not None
+        and x.dtype == th.float32
+        and len({w.dtype for w in weights}) <= 1
+        and all(w.dtype in kernel.dtypes for w in weights)
+        and all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
     )
 
 
 def stack_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: bool = True) -> th.Tensor:
     """Every slot's MLP on its input: ``h_{l+1}[m] = act(h_l[m] @ W_l[m] + b_l[m])``, no act after the last.
 
-    :param x: ``(batch, in)``, shared by all slots, or ``(M, batch, in)``, one input per slot.
-    :param layers: ``(weight, bias)`` per layer, ``(M, in_l, out_l)`` and ``(M, out_l)``.
+    :param x: ``(batch, in)``, shared by all slots, or ``(M, batch, in)``, one input per slot; float32.
+    :param layers: ``(weight, bias)`` per layer, ``(M, in_l, out_l)`` and ``(M, out_l)``, every weight and
+        bias of one dtype: float32, float16 or bfloat16 (read as such, accumulated in float32).
     :param relu: ReLU between layers (else the identity).
-    :return: ``(M, batch, out)`` of the last layer.
+    :return: ``(M, batch, out)`` of the last layer, float32.
 
     Call only where :func:`supports` holds. Inputs are made contiguous (the stack's buffers already are).
     """
@@ -165,6 +183,18 @@ def stack_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: boo
     assert kernel is not None
     if not 1 <= len(layers) <= MAX_LAYERS:
         raise ValueError(f"the kernel takes 1 to {MAX_LAYERS} layers, got {len(layers)}")
+    if x.dtype != th.float32:
+        raise ValueError(f"x.dtype={x.dtype} is invalid: the kernel takes float32 inputs")
+    dtype = layers[0][0].dtype
+    for i, (w, b) in enumerate(layers):
+        if w.dtype != dtype or b.dtype != dtype:
+            raise ValueError(
+                f"dtypes do not match at layer {i}: weight {w.dtype}, bias {b.dtype}; every weight and bias "
+                f"must have layer 0's weight dtype {dtype}"
+            )
+    if dtype not in kernel.dtypes:
+        allowed = ", ".join(sorted(str(d) for d in kernel.dtypes))
+        raise ValueError(f"weight dtype={dtype} is invalid for the {kernel.isa} kernel on this CPU: allowed {allowed}")
     n_slots = layers[0][0].shape[0]
     if x.dim() == 3 and x.stride(0) == 0:
         x = x[0]  # an input broadcast over the slots: read it once
@@ -183,7 +213,7 @@ def stack_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: boo
         sizes.append(w.shape[2])
         weights.append(w.contiguous())
         biases.append(b.contiguous())
-    out = x.new_empty(n_slots, batch, sizes[-1])
+    out = x.new_empty(n_slots, batch, sizes[-1])  # float32, as x
     rc = kernel.fn(
         n_slots,
         batch,
@@ -196,6 +226,7 @@ def stack_mlp(x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], relu: boo
         out.data_ptr(),
         int(relu),
         PREFETCH_AHEAD,
+        DTYPES[dtype],
     )
     if rc == -2:
         raise MemoryError("native kernel: could not allocate its activation buffers")
