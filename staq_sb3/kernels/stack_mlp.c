@@ -22,6 +22,7 @@
  * float32 kernel gives on its weights converted to float32, from half the bytes. One kernel body serves the
  * three types: its functions take the element type as a parameter, and the entry point calls the inlined
  * body with each constant, so the compiler folds the type's loads and strides into three specialised loops.
+ * With half the bytes to read, batches of 4 or more become FMA bound on AVX2 (B x I x O / 8 FMAs a layer).
  */
 #include <cpuid.h>
 #include <stddef.h>
@@ -100,18 +101,23 @@ INLINE vec load_tail(const void* p, int n, const void* end, vmask mask, int t) {
   return load(pad, t);
 }
 
-/* The software-prefetch stream: the weight matrices of one slot (bytes), segment by segment. A register
- * block copies the current segment (cur, end) into locals for its loop, so that they stay in registers. */
+/* The software-prefetch stream: the weight matrices of one slot (bytes), segment by segment, paced at
+ * `lines` prefetches per `iters` inner iterations (a running credit, so that fewer lines than iterations
+ * spread over all of them instead of one per iteration up front: when bursts fill the miss buffers, the
+ * FMAs wait; M = 300 Hopper nets at batch 8, AVX2 on a 2-core EPYC (Zen 2): 1.4x the read floor, against
+ * 2.0x). A register block copies the current segment (cur, end) and the credit into locals for its loop,
+ * so that they stay in registers. */
 typedef struct {
   const char* p[MAX_LAYERS];
   const char* end[MAX_LAYERS];
   const char *cur, *cur_end;
-  int seg, n_seg, per_iter;
+  long credit, lines, iters;
+  int seg, n_seg;
 } prefetcher;
 
-/* Issue the stream's next per_iter prefetches (into L2); *cur, *end: its current segment. */
-INLINE void prefetch_step(prefetcher* pf, const char** cur, const char** end) {
-  for (int k = 0; k < pf->per_iter; k++) {
+/* One inner iteration's prefetches (into L2); *cur, *end: the stream's current segment, *credit its pacing. */
+INLINE void prefetch_step(prefetcher* pf, const char** cur, const char** end, long* credit) {
+  for (*credit += pf->lines; *credit >= pf->iters; *credit -= pf->iters) {
     if (*cur >= *end) {
       if (pf->seg >= pf->n_seg) return;
       *cur = pf->p[pf->seg];
@@ -134,6 +140,7 @@ INLINE void prefetch_step(prefetcher* pf, const char** cur, const char** end) {
     (void)mask, (void)w_end, (void)b_end;                                                         \
     vec acc[K][NB][NV];                                                                           \
     const char *pf_cur = pf->cur, *pf_end = pf->cur_end;                                          \
+    long pf_credit = pf->credit;                                                                  \
     _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                       \
       vec b = MASKED ? load_tail(bias, n, b_end, mask, t) : load(elem(bias, v * VW, t), t);       \
       _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++) {                                     \
@@ -143,7 +150,7 @@ INLINE void prefetch_step(prefetcher* pf, const char** cur, const char** end) {
     }                                                                                             \
     int i = 0;                                                                                    \
     for (; i + K <= I; i += K) {                                                                  \
-      prefetch_step(pf, &pf_cur, &pf_end);                                                        \
+      prefetch_step(pf, &pf_cur, &pf_end, &pf_credit);                                            \
       _Pragma("GCC unroll 16") for (int k = 0; k < K; k++) {                                      \
         const void* wi = elem(w, (size_t)(i + k) * O, t);                                         \
         vec x[NV];                                                                                \
@@ -166,6 +173,7 @@ INLINE void prefetch_step(prefetcher* pf, const char** cur, const char** end) {
     }                                                                                             \
     pf->cur = pf_cur;                                                                             \
     pf->cur_end = pf_end;                                                                         \
+    pf->credit = pf_credit;                                                                       \
     _Pragma("GCC unroll 16") for (int r = 0; r < NB; r++)                                         \
       _Pragma("GCC unroll 16") for (int v = 0; v < NV; v++) {                                     \
         vec a = acc[0][r][v];                                                                     \
@@ -242,7 +250,7 @@ INLINE int stack_mlp(int M, int B, int L, const int* sizes, const void* const* w
   float* work = NULL; /* two ping-pong activation buffers (B x widest) */
   if (L > 1 && !(work = malloc(sizeof(float) * 2 * (size_t)B * widest))) return -2;
   if (iters < 1) iters = 1; /* narrow layers with fewer inputs than partial sums: no prefetch steps */
-  prefetcher pf = {.n_seg = 0, .per_iter = ahead > 0 ? (int)((lines + iters - 1) / iters) : 0};
+  prefetcher pf = {.n_seg = 0, .lines = ahead > 0 ? lines : 0, .iters = iters};
   const void *w_end[MAX_LAYERS], *b_end[MAX_LAYERS];
   for (int l = 0; l < L; l++) {
     w_end[l] = elem(w[l], (size_t)M * sizes[l] * sizes[l + 1], t);
@@ -251,6 +259,7 @@ INLINE int stack_mlp(int M, int B, int L, const int* sizes, const void* const* w
   for (int m = 0; m < M; m++) {
     pf.seg = 0;
     pf.cur = pf.cur_end = NULL;
+    pf.credit = 0;
     pf.n_seg = m + ahead < M && ahead > 0 ? L : 0;
     for (int l = 0; l < pf.n_seg; l++) {
       const size_t n = (size_t)sizes[l] * sizes[l + 1];
