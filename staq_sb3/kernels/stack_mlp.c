@@ -35,6 +35,7 @@
 typedef __m512 vec;
 #define VW 16  /* floats per vector */
 #define ACC 16 /* accumulators per register block (of 32 registers) */
+#define MAX_ROWS 8 /* batch rows per register block at most */
 #define VLOAD _mm512_loadu_ps
 #define VSTORE _mm512_storeu_ps
 #define VSET1 _mm512_set1_ps
@@ -53,6 +54,10 @@ typedef __mmask16 vmask;
 typedef __m256 vec;
 #define VW 8
 #define ACC 8 /* of 16 registers */
+/* 4 rows x 2 vectors (6 loads per 8 FMAs) rather than 8 x 1 (9: one weight vector, 8 broadcasts): though
+ * batches of 8 then read the weights twice (the second time from L2), M = 300 Hopper nets at batch 8-16
+ * run 5-20% faster on a Zen 2 EPYC, where those batches are FMA and load bound */
+#define MAX_ROWS 4
 #define VLOAD _mm256_loadu_ps
 #define VSTORE _mm256_storeu_ps
 #define VSET1 _mm256_set1_ps
@@ -200,7 +205,7 @@ static const int ROWS[4] = {8, 4, 2, 1};
 static long layer_iters(int B, int I, int O) {
   long iters = 0;
   for (int k = 0, b = 0; k < 4; k++)
-    for (; b + ROWS[k] <= B; b += ROWS[k]) {
+    for (; ROWS[k] <= MAX_ROWS && b + ROWS[k] <= B; b += ROWS[k]) {
       int wide = (ACC / ROWS[k]) * VW;
       long narrow = (O % wide) / VW + (O % VW != 0);
       iters += (long)I * (O / wide) + narrow * (I / PARTIALS(ROWS[k]));
@@ -213,7 +218,7 @@ INLINE void layer(int B, int I, int O, const void* w, const void* bias, const vo
                   const float* h, float* out, int relu, prefetcher* pf, int t) {
   int b = 0;
 #define ROW_GROUP(NB)                                                                             \
-  for (; b + NB <= B; b += NB) {                                                                  \
+  for (; NB <= MAX_ROWS && b + NB <= B; b += NB) {                                                \
     const float* hb = h + (size_t)b * I;                                                          \
     float* ob = out + (size_t)b * O;                                                              \
     int o = 0;                                                                                    \
