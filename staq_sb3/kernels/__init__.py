@@ -158,13 +158,13 @@ def supports(x: th.Tensor, *weights: th.Tensor) -> bool:
     without grad, ``x`` float32 and the weights of one dtype that the kernel runs on this CPU
     (float32, bfloat16, and float16 where the CPU converts it: ``load().dtypes``)."""
     kernel = load() if _enabled else None
-    tensors = (x, *weights)
+    if kernel is None or x.dtype != th.float32:
+        return False
+    dtype = weights[0].dtype if weights else th.float32
     return (
-        kernel is not None
-        and x.dtype == th.float32
-        and len({w.dtype for w in weights}) <= 1
-        and all(w.dtype in kernel.dtypes for w in weights)
-        and all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+        dtype in kernel.dtypes
+        and all(w.dtype == dtype for w in weights)
+        and all(t.device.type == "cpu" and not t.requires_grad for t in (x, *weights))
     )
 
 
