@@ -62,6 +62,8 @@ FALLBACK_ENTRY_POINT = "rl_zoo3.train"
 
 _ABLATION_M = re.compile(r"^(?P<algo>[a-z0-9_]+)-M(?P<m>\d+)$")
 _CNN_SUFFIX = "-cnn"
+STACK_DTYPE_SUFFIXES = {"-f16": "float16", "-bf16": "bfloat16"}
+"""Label suffixes of StaQ's half-precision stacks: ``"staq-f16"`` runs ``staq`` with ``stack_dtype='float16'``."""
 _LABEL = re.compile(r"^[A-Za-z0-9_.+-]+$")
 
 
@@ -74,8 +76,9 @@ def parse_algo_label(label: str) -> tuple[str, dict[str, str]]:
     """Split an algorithm label into the zoo algorithm and the overrides the label implies.
 
     ``"ppo"`` -> ``("ppo", {})``; a memory-ablation label ``"staq-M50"`` -> ``("staq", {"memory_size": "50"})``;
+    a half-precision stack ``"staq-f16"`` -> ``("staq", {"stack_dtype": "'float16'"})`` (``-bf16``: bfloat16);
     a conv-network label ``"dqn-cnn"`` -> ``("dqn", {})`` (its configuration file is another one: see
-    :func:`conf_name`).
+    :func:`conf_name`). Suffixes combine in that order: ``"staq-M50-f16-cnn"``.
 
     :param label: algorithm label (letters, digits, ``_ . + -``)
     :return: ``(algo, overrides)``, override values being Python expressions as ``--hyperparams`` takes them
@@ -84,10 +87,14 @@ def parse_algo_label(label: str) -> tuple[str, dict[str, str]]:
     if not _LABEL.match(label):
         raise ValueError(f"algorithm label {label!r}: only letters, digits and '_.+-' are allowed")
     label = label.removesuffix(_CNN_SUFFIX)
+    implied: dict[str, str] = {}
+    for suffix, dtype in STACK_DTYPE_SUFFIXES.items():
+        if label.endswith(suffix):
+            label, implied = label.removesuffix(suffix), {"stack_dtype": repr(dtype)}
     match = _ABLATION_M.match(label)
     if match:
-        return match["algo"], {"memory_size": match["m"]}
-    return label, {}
+        return match["algo"], {"memory_size": match["m"], **implied}
+    return label, implied
 
 
 def conf_name(label: str) -> str:

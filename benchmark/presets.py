@@ -1,4 +1,5 @@
-"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``beyond-cpu``, ``paper``, ``ablation-m``, ``ablation-m-cpu``.
+"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``beyond-cpu``, ``paper``, ``ablation-m``, ``ablation-m-cpu``,
+``half-cpu``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
@@ -135,6 +136,12 @@ ABLATION_M_CPU_OVERRIDES: dict[str, dict[str, str]] = {
     "staq": {"policy_update_interval": "375", "learning_starts": "1000", "ent_decay_steps": "50000"},
 }
 
+# --- half-cpu: StaQ's float16 stack beside its float32 one, at the cpu preset's StaQ config (issue 25) ----------
+HALF_CPU_OVERRIDES: dict[str, dict[str, str]] = {
+    # the cpu preset's StaQ (M=100, an update every 1000 steps: the stack is full from ~101K steps on)
+    "staq": dict(CPU_OVERRIDES["staq"]),
+}
+
 PRESETS: dict[str, Preset] = {
     preset.name: preset
     for preset in (
@@ -212,6 +219,17 @@ PRESETS: dict[str, Preset] = {
             eval_freq=5_000,
             eval_episodes=10,
             overrides=ABLATION_M_CPU_OVERRIDES,
+        ),
+        Preset(
+            name="half-cpu",
+            description="StaQ with a float32 and a float16 stack: CartPole-v1, Acrobot-v1, 2 seeds, 150K steps (cpu config)",
+            algos=("staq", "staq-f16"),
+            envs=("CartPole-v1", "Acrobot-v1"),
+            seeds=(0, 1),
+            steps=150_000,
+            eval_freq=5_000,
+            eval_episodes=10,
+            overrides=HALF_CPU_OVERRIDES,
         ),
     )
 }

@@ -138,6 +138,18 @@ def test_ablation_label_runs_staq_with_its_memory_size_override() -> None:
         parse_algo_label("staq M50")
 
 
+def test_a_half_precision_label_runs_staq_with_its_stack_dtype_quoted_for_the_zoo() -> None:
+    assert parse_algo_label("staq-f16") == ("staq", {"stack_dtype": "'float16'"})
+    assert parse_algo_label("staq-M50-bf16") == ("staq", {"memory_size": "50", "stack_dtype": "'bfloat16'"})
+    assert parse_algo_label("staq-f16-cnn") == ("staq", {"stack_dtype": "'float16'"})
+    assert conf_name("staq-f16-cnn") == "staq_cnn"
+    jobs = get_preset("half-cpu").jobs()
+    assert {j.label for j in jobs} == {"staq", "staq-f16"} and len(jobs) == 8
+    half = next(j for j in jobs if j.label == "staq-f16")
+    assert dict(half.hyperparams)["stack_dtype"] == "'float16'" and dict(half.hyperparams)["memory_size"] == "100"
+    assert "stack_dtype:'float16'" in " ".join(build_command(half, Path("/tmp/run")))
+
+
 def test_invalid_job_arguments_are_rejected_with_the_argument_name() -> None:
     with pytest.raises(ValueError, match="eval_freq"):
         Job.make("ppo", "CartPole-v1", 0, 1000, 2000, 5)
