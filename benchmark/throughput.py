@@ -325,6 +325,7 @@ def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]
     for n_envs in (1, 8):
         models: dict[str, StaQ | DQN] = {
             "StaQ M=300": staq_model(300, device, n_envs),
+            "StaQ M=300 float16": staq_model(300, device, n_envs, stack_dtype="float16"),
             "StaQ M=1": staq_model(1, device, n_envs),
             "DQN": dqn_model(device, n_envs),
         }
@@ -343,7 +344,7 @@ def learn_throughput(device: th.device, steps: int, rounds: int) -> list[Result]
                 Result(
                     f"learn() steps/s, n_envs={n_envs}: {name} / DQN",
                     rates[name] / rates["DQN"],
-                    goal if name == "StaQ M=300" else None,
+                    goal if name in ("StaQ M=300", "StaQ M=300 float16") else None,
                     ">=",
                     f"{name} {rates[name]:.0f} steps/s, DQN {rates['DQN']:.0f} steps/s",
                 )
@@ -493,7 +494,40 @@ def overlap_capacity(repeats: int, rounds: int = 3, memory_size: int = 300) -> l
     ]
 
 
-# -- 3d. the finite-data check of every environment step ----------------------------------------
+# -- 3d. the worker thread's auto setting against on and off ------------------------------------------
+def overlap_auto(steps: int, rounds: int) -> list[Result]:
+    """``learn()`` steps/s with the worker thread on, off, and left to StaQ (``None``: timed and decided as it
+    learns, :class:`~staq_sb3.threads.OverlapTuner`), for a tiny critic (32x32, M=50) and a Hopper-sized one
+    (256x256, M=300). The auto setting should match the faster of the two: auto / best >= 0.97 (noise)."""
+    cpu = th.device("cpu")
+    results = []
+    for name, memory_size, arch in (("32x32, M=50", 50, [32, 32]), ("256x256, M=300", 300, NET_ARCH)):
+        models = {
+            setting: staq_model(
+                memory_size, cpu, policy_kwargs=dict(net_arch=arch), overlap_acting=flag, overlap_targets=flag
+            )
+            for setting, flag in (("auto", None), ("on", True), ("off", False))
+        }
+        for model in models.values():
+            fill_buffer(model, 50_000)
+            model.learn(2500)  # past learning_starts and the auto setting's timing of a full stack
+        rates = interleaved({s: (lambda m=m: learn_rate(m, steps)) for s, m in models.items()}, rounds)
+        decided = models["auto"]._tuner.decisions
+        choice = "on" if decided and decided[-1][1] else "off"
+        best = max(rates["on"], rates["off"])
+        results.append(
+            Result(
+                f"learn() steps/s, {name}: worker auto / the faster of on and off",
+                rates["auto"] / best,
+                0.97,
+                ">=",
+                f"auto {rates['auto']:.0f} (chose {choice}), on {rates['on']:.0f}, off {rates['off']:.0f} steps/s",
+            )
+        )
+    return results
+
+
+# -- 3e. the finite-data check of every environment step ----------------------------------------
 def step_check_cost(
     device: th.device,
     steps: int,
@@ -647,7 +681,7 @@ def gpu_training(device: th.device, steps: int) -> list[Result]:
 MINATAR_ENV_ID = "MinAtar/Breakout-v1"  # 10x10x4 grid in {0, 1}, 3 actions
 
 
-def conv_policy(kind: str, memory_size: int, device: th.device) -> StaQPolicy:
+def conv_policy(kind: str, memory_size: int, device: th.device, stack_dtype: str = "float32") -> StaQPolicy:
     """A full stack of ``memory_size`` critics: ``"minatar"`` (MinAtarCNN on 10x10x4: conv 16, 128 units)
     or ``"nature"`` (NatureCNN on 4x84x84, Atari's frame stack, 6 actions)."""
     if kind == "minatar":
@@ -655,7 +689,9 @@ def conv_policy(kind: str, memory_size: int, device: th.device) -> StaQPolicy:
         n_actions = 3
     else:
         space, n_actions = spaces.Box(0, 255, (4, 84, 84), np.uint8), 6
-    policy = CnnPolicy(space, spaces.Discrete(n_actions), lambda _: 1e-4, memory_size=memory_size).to(device)
+    policy = CnnPolicy(
+        space, spaces.Discrete(n_actions), lambda _: 1e-4, memory_size=memory_size, stack_dtype=stack_dtype
+    ).to(device)
     fill_stack(policy.actor, policy.q_net)
     return policy
 
@@ -676,6 +712,18 @@ def conv_acting(device: th.device, repeats: int, kinds: tuple[str, ...], memory_
                 1.1,
                 "<=",
                 f"{n_bytes / 1e6:.0f} MB for {raw / 1e6:.0f} MB of parameters and buffers",
+            )
+        )
+        half = conv_policy(kind, memory_size, device, "float16").actor
+        half_bytes = sum(t.numel() * t.element_size() for t in half.buffers())
+        del half
+        results.append(
+            Result(
+                f"stack bytes, M={memory_size}, {name}: float16 / float32",
+                half_bytes / n_bytes,
+                0.51,
+                "<=",
+                f"{half_bytes / 1e6:.0f} MB in float16, {n_bytes / 1e6:.0f} MB in float32",
             )
         )
         n = max(3, repeats // 4) if kind == "nature" else repeats  # a NatureCNN stack's forward takes ~1 s on a CPU
@@ -738,25 +786,29 @@ def conv_learn_throughput(device: th.device, steps: int, rounds: int) -> list[Re
         device=device,
         seed=0,
     )
-    staq = StaQ("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), memory_size=300, **common)  # type: ignore[arg-type]
-    staq.set_logger(Logger(None, []))
-    fill_stack(staq.actor, staq.q_net)
-    models: dict[str, StaQ | DQN] = {
-        "StaQ CNN M=300": staq,
-        "DQN": DQN("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), **common),  # type: ignore[arg-type]
-    }
+    models: dict[str, StaQ | DQN] = {}
+    for name, dtype in (("StaQ CNN M=300", "float32"), ("StaQ CNN M=300 float16", "float16")):
+        staq = StaQ(
+            "CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), memory_size=300, stack_dtype=dtype, **common
+        )  # type: ignore[arg-type]
+        staq.set_logger(Logger(None, []))
+        fill_stack(staq.actor, staq.q_net)
+        models[name] = staq
+    models["DQN"] = DQN("CnnPolicy", make_vec_env(MINATAR_ENV_ID, n_envs=1, seed=0), **common)  # type: ignore[arg-type]
     for model in models.values():
         fill_image_buffer(model, 50_000)
         model.learn(1500)
     rates = interleaved({name: (lambda m=m: learn_rate(m, steps)) for name, m in models.items()}, rounds)
     return [
         Result(
-            "learn() steps/s, n_envs=1, MinAtar-sized CNN: StaQ M=300 / DQN",
-            rates["StaQ CNN M=300"] / rates["DQN"],
+            f"learn() steps/s, n_envs=1, MinAtar-sized CNN: {name} / DQN",
+            rates[name] / rates["DQN"],
             0.5,
             ">=",
-            f"StaQ {rates['StaQ CNN M=300']:.0f} steps/s, DQN {rates['DQN']:.0f} steps/s (MinAtarCNN, batch 256)",
+            f"StaQ {rates[name]:.0f} steps/s, DQN {rates['DQN']:.0f} steps/s (MinAtarCNN, batch 256)",
         )
+        for name in models
+        if name != "DQN"
     ]
 
 
@@ -782,7 +834,7 @@ def machine_description(device: th.device, threads: int) -> str:
     )
 
 
-SECTIONS = ("acting", "kernel", "update", "learn", "threads", "overlap", "checks", "memory", "gpu", "conv")
+SECTIONS = ("acting", "kernel", "update", "learn", "threads", "overlap", "auto", "checks", "memory", "gpu", "conv")
 """What ``--only`` can name; every section but ``conv`` (NatureCNN stacks of ~2 GB) runs by default."""
 
 
@@ -818,6 +870,7 @@ def main(argv: list[str] | None = None) -> None:
         ("learn", lambda: learn_throughput(device, steps, rounds)),
         ("threads", lambda: thread_settings(root, steps, rounds) if device.type == "cpu" else []),
         ("overlap", lambda: overlap_capacity(repeats) if device.type == "cpu" else []),
+        ("auto", lambda: overlap_auto(steps, rounds) if device.type == "cpu" else []),
         ("checks", lambda: step_check_cost(device, steps, rounds)),
         ("memory", lambda: memory(root)),
     ]

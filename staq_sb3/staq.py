@@ -28,8 +28,11 @@ from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack, TwinTargets
 from staq_sb3.threads import (
     ActingPipeline,
+    MainThreads,
+    OverlapTuner,
     deferred_interrupts,
     overlap_enabled,
+    overlap_possible,
     stack_observations,
     threads_beside_worker,
 )
@@ -113,7 +116,8 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
     :param max_grad_norm: gradient-norm clipping of the critic (``None``: no clipping, as the paper).
     :param overlap_acting: compute the stack's logits of each new observation on a worker thread while
         the critic takes its gradient step (the results are identical; a replay row whose logits are
-        not ready is waited for). ``None``: on when the device is the CPU and there are >= 2 cores.
+        not ready is waited for). ``None``: on the CPU with >= 2 cores, used where timing shows it makes
+        ``learn()`` faster on this machine (:class:`~staq_sb3.threads.OverlapTuner`); elsewhere off.
     :param overlap_targets: when a ``train()`` call takes several gradient steps, gather the next
         minibatch and compute its TD target (target networks and cached logits only, not the online
         critic) on the worker thread while the critic takes the current step, whenever the worker is
@@ -235,6 +239,9 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         self._next_policy_update = learning_starts + policy_update_interval
         self._cache_statistics: ObservationStatistics = None  # what the cached logits were computed under
         self._acting = ActingPipeline()  # the worker thread and what it computes (not saved)
+        self._tuner = OverlapTuner()  # the worker's auto setting (not saved)
+        self._last_decision: tuple[int, bool, float, float] | None = None
+        self._main_threads: MainThreads | None = None
         self._critic_log = _CriticLog()  # since the last log dump (not saved)
         if _init_setup_model:
             self._setup_model()
@@ -325,7 +332,7 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
         terminal = stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
-        overlap = overlap_enabled(self.overlap_acting, self.device)
+        overlap = overlap_enabled(self.overlap_acting, self.device, self._tuner)
         self._acting.submit(self._logits_of, new_obs, terminal, ended, replay_buffer, overlap)
 
     def predict(
@@ -381,7 +388,7 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
             next_logits = data.next_logits if cached else self.policy.logits(data.next_observations)
             return data, self._td_target(data, next_logits, tau, u)
 
-        overlap = overlap_enabled(self.overlap_targets, self.device)
+        overlap = overlap_enabled(self.overlap_targets, self.device, self._tuner)
         return self._acting.minibatches(
             n, draw, compute, lambda step: overlap and (start + step + 1) % self.target_update_interval != 0
         )
@@ -419,6 +426,7 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         """End of iteration k: plan the EPMD step (M = the stack's capacity), refresh the cache with it, apply it
         to the stack. Atomic: an interrupt or an error before the commit leaves stack and cache as they were."""
         self._acting.join()  # the worker must not read the stack while it changes
+        self._tuner.interrupt()  # this step is not a typical one to time
         tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
         plan = self.actor.plan(tau=tau, eta=self.kl_weight, weight_correction=self.weight_correction)
         staged = self.actor.stage(self.q_net)  # Q^k as the stack will hold it
@@ -494,11 +502,8 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> SelfStaQ:
         # The worker thread and the main thread's intra-op threads share the cores (staq_sb3.threads)
-        beside_worker = overlap_enabled(self.overlap_acting, self.device) or overlap_enabled(
-            self.overlap_targets, self.device
-        )
         try:
-            with threads_beside_worker(beside_worker):
+            with threads_beside_worker(self._worker_in_use()) as self._main_threads:
                 super().learn(
                     total_timesteps=total_timesteps,
                     callback=callback,
@@ -510,7 +515,33 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
                 self._end_iteration_if_due()  # a budget that ends on an iteration's last step
         finally:
             self._acting.join()
+            self._main_threads = None
         return self
+
+    def _worker_in_use(self) -> bool:
+        return overlap_enabled(self.overlap_acting, self.device, self._tuner) or overlap_enabled(
+            self.overlap_targets, self.device, self._tuner
+        )
+
+    def _on_step(self) -> None:
+        """After every environment step: the worker thread's auto setting is timed and decided (OverlapTuner)."""
+        auto = None in (self.overlap_acting, self.overlap_targets) and overlap_possible(self.device)
+        if not auto:
+            return
+        before = self._worker_in_use()
+        learning = self.num_timesteps > self.learning_starts
+        self._tuner.step(len(self.actor) if learning else 0, self.actor.capacity)
+        if self._tuner.decisions and self._tuner.decisions[-1] is not self._last_decision:
+            self._last_decision = self._tuner.decisions[-1]
+            size, on, t_on, t_off = self._last_decision
+            self.logger.record("train/overlap", int(on))
+            if self.verbose >= 1:
+                print(
+                    f"StaQ: worker thread {'on' if on else 'off'} for a stack of {size} "
+                    f"({t_on * 1e3:.2f} ms a step with it, {t_off * 1e3:.2f} ms without)"
+                )
+        if self._main_threads is not None and self._worker_in_use() != before:
+            self._main_threads.beside_worker(self._worker_in_use())
 
     def __getstate__(self) -> dict[str, Any]:
         # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the pipeline copies as a new one
@@ -519,7 +550,8 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
 
     # -- saving ------------------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "twin_targets", "_acting", "_critic_log", "_cache_statistics"]
+        excluded = ["actor", "q_net", "twin_targets", "_acting", "_critic_log", "_cache_statistics", "_tuner"]
+        excluded += ["_last_decision", "_main_threads"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -531,4 +563,5 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         override checked first); the loaded model's replay cache is rebuilt at its next ``learn()`` if needed."""
         model = super().load(path, env=env, **kwargs)
         model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), _CriticLog(), None
+        model._tuner, model._last_decision, model._main_threads = OverlapTuner(), None, None
         return model

@@ -19,8 +19,9 @@ on one worker thread while the main thread takes the critic's gradient step (``o
   cores, so the worker and the gradient step slow each other down.
 
 :class:`Worker` is that thread: :func:`worker_initializer` makes it single-threaded, and
-:func:`threads_beside_worker` caps the main thread at the cores the worker leaves free, for the
-duration of ``learn()``. :func:`overlap_enabled` decides whether StaQ uses it.
+:func:`threads_beside_worker` caps the main thread at the cores the worker leaves free while it runs.
+:func:`overlap_enabled` says whether StaQ uses it: as set, or, by default (``None``), as an
+:class:`OverlapTuner` measures it to be worth it on the machine at hand.
 """
 
 from __future__ import annotations
@@ -28,7 +29,9 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import statistics
 import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -41,10 +44,14 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ActingPipeline",
+    "MainThreads",
+    "OverlapTuner",
     "Worker",
     "available_cores",
     "deferred_interrupts",
+    "main_thread_count",
     "overlap_enabled",
+    "overlap_possible",
     "threads_beside_worker",
     "worker_initializer",
 ]
@@ -67,27 +74,35 @@ def worker_initializer() -> None:
     th.set_num_threads(1)
 
 
+class MainThreads:
+    """The main thread's intra-op threads during ``learn()``: capped at the cores a worker leaves
+    (:func:`main_thread_count`) while a worker runs beside it, ``threads`` otherwise."""
+
+    def __init__(self, threads: int) -> None:
+        self.threads = threads
+
+    def beside_worker(self, active: bool) -> None:
+        wanted = main_thread_count(active, self.threads)
+        if th.get_num_threads() != wanted:
+            th.set_num_threads(wanted)
+
+
 @contextlib.contextmanager
-def threads_beside_worker(active: bool) -> Iterator[int]:
+def threads_beside_worker(active: bool) -> Iterator[MainThreads]:
     """Cap the calling (main) thread's intra-op threads at ``available_cores() - 1`` while a worker runs.
 
-    On exit the main thread's own count is set again with ``torch.set_num_threads``, which also
-    restores the default that new threads start from (the worker's initializer set it to 1).
-    Yields the main thread's intra-op threads inside the block.
+    Yields a :class:`MainThreads`, whose :meth:`~MainThreads.beside_worker` moves the cap as the worker is
+    switched on or off. On exit the main thread's own count is set again with ``torch.set_num_threads``, which
+    also restores the default that new threads start from (the worker's initializer set it to 1).
 
-    :param active: whether a worker thread may run beside the main thread (else nothing changes).
+    :param active: whether a worker thread runs beside the main thread at the start.
     """
-    threads = th.get_num_threads()
-    if not active:
-        yield threads
-        return
-    inside = max(1, min(threads, available_cores() - 1))
-    if inside != threads:
-        th.set_num_threads(inside)
+    main = MainThreads(th.get_num_threads())
+    main.beside_worker(active)
     try:
-        yield inside
+        yield main
     finally:
-        th.set_num_threads(threads)
+        th.set_num_threads(main.threads)
 
 
 @contextlib.contextmanager
@@ -108,11 +123,90 @@ def deferred_interrupts() -> Iterator[None]:
             previous(*received[0])
 
 
-def overlap_enabled(setting: bool | None, device: th.device) -> bool:
-    """StaQ's ``overlap_acting`` / ``overlap_targets``: as set, or by default on CPU with >= 2 cores."""
-    if setting is None:
-        return device.type == "cpu" and available_cores() >= 2
-    return setting
+def overlap_possible(device: th.device) -> bool:
+    """A worker thread can run beside the main one: the device is the CPU and there are >= 2 cores."""
+    return device.type == "cpu" and available_cores() >= 2
+
+
+def main_thread_count(beside_worker: bool, threads: int) -> int:
+    """The main thread's intra-op threads: ``threads``, or the cores a running worker leaves (at least 1)."""
+    return max(1, min(threads, available_cores() - 1)) if beside_worker else threads
+
+
+class OverlapTuner:
+    """StaQ's ``overlap_acting=None`` / ``overlap_targets=None`` ("auto"): the worker thread is used where it makes
+    ``learn()`` faster *on the machine at hand*, and only there.
+
+    Whether it does depends on the CPU (two cores that share execution units or memory bandwidth slow each other
+    down), on the networks (a tiny critic's gradient step leaves nothing to overlap) and on the stack's size
+    (acting costs ``M`` network reads). So it is measured, not modelled: once learning runs with a stack of 1
+    network, and again each time the stack has grown ``growth`` times (1, 4, 16, 64, 256 networks, and full),
+    ``window`` environment steps are timed with the worker and without it, alternately, twice each
+    (with, without, with, without: drifts cancel); the worker is kept if its steps took at most ``1 - margin``
+    of the others'. Off is the default and wins ties. Results do not depend on the choice (overlap changes
+    when things run, never what they compute), so switching is safe at any step. A window that contains a
+    policy update (:meth:`interrupt`) is timed again.
+
+    :param clock: seconds (``time.perf_counter``; tests pass their own).
+    """
+
+    window = 128
+    margin = 0.03
+    growth = 4
+
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+        self._clock = clock
+        self.enabled = False
+        self.decisions: list[tuple[int, bool, float, float]] = []
+        """(stack size, worker on, seconds per step with it, without it) of every decision made."""
+        self._decided_size = 0
+        self._plan: list[bool] = []  # the modes of the windows still to time
+        self._times: dict[bool, list[float]] = {True: [], False: []}
+        self._start = 0.0
+        self._steps = 0
+        self._size = 0
+
+    @property
+    def measuring(self) -> bool:
+        return bool(self._plan)
+
+    def mode(self) -> bool:
+        """Whether to use the worker now: the current window's mode while measuring, else the decision."""
+        return self._plan[0] if self._plan else self.enabled
+
+    def step(self, stack_size: int, capacity: int) -> None:
+        """After each environment step while learning, with the stack's size (0: nothing to time yet)."""
+        now = self._clock()
+        if not self._plan:
+            grown = stack_size >= max(1, self.growth * self._decided_size)
+            filled = stack_size == capacity and self._decided_size != capacity
+            if stack_size >= 1 and (grown or filled):
+                self._plan, self._times, self._size = [True, False, True, False], {True: [], False: []}, stack_size
+                self._start, self._steps = now, 0
+            return
+        self._steps += 1
+        if self._steps < self.window:
+            return
+        self._times[self._plan.pop(0)].append((now - self._start) / self._steps)
+        self._start, self._steps = now, 0
+        if not self._plan:
+            on, off = statistics.mean(self._times[True]), statistics.mean(self._times[False])
+            self.enabled = on <= (1 - self.margin) * off
+            self._decided_size = self._size
+            self.decisions.append((self._size, self.enabled, on, off))
+
+    def interrupt(self) -> None:
+        """The current window holds an unusual step (a policy update): time it again."""
+        if self._plan:
+            self._start, self._steps = self._clock(), 0
+
+
+def overlap_enabled(setting: bool | None, device: th.device, tuner: OverlapTuner | None = None) -> bool:
+    """StaQ's ``overlap_acting`` / ``overlap_targets``: as set; ``None``: as ``tuner`` decides where a worker
+    can run (:func:`overlap_possible`), else off."""
+    if setting is not None:
+        return setting
+    return overlap_possible(device) and tuner is not None and tuner.mode()
 
 
 class Worker:

@@ -97,12 +97,94 @@ def test_worker_runs_jobs_in_submission_order_on_one_single_threaded_thread() ->
         assert not clone.started and clone.submit(lambda: 7).result() == 7
 
 
-def test_overlap_is_on_by_default_only_on_a_cpu_with_two_cores(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_auto_overlap_follows_the_tuner_and_only_on_a_cpu_with_two_cores(monkeypatch: pytest.MonkeyPatch) -> None:
     from staq_sb3 import threads
 
     cpu, cuda = th.device("cpu"), th.device("cuda")
+    tuner = threads.OverlapTuner()
     monkeypatch.setattr(threads, "available_cores", lambda: 2)
-    assert threads.overlap_enabled(None, cpu) and not threads.overlap_enabled(None, cuda)
-    assert threads.overlap_enabled(True, cuda) and not threads.overlap_enabled(False, cpu)
+    assert not threads.overlap_enabled(None, cpu, tuner)  # off until timing says otherwise
+    tuner.enabled = True
+    assert threads.overlap_enabled(None, cpu, tuner) and not threads.overlap_enabled(None, cuda, tuner)
+    assert threads.overlap_enabled(True, cuda) and not threads.overlap_enabled(False, cpu, tuner)
     monkeypatch.setattr(threads, "available_cores", lambda: 1)
-    assert not threads.overlap_enabled(None, cpu)
+    assert not threads.overlap_enabled(None, cpu, tuner)
+
+
+class FakeClock:
+    """Steps take ``cost[mode]`` seconds, the mode being what the tuner asks for at each step."""
+
+    def __init__(self, tuner, cost: dict[bool, float]) -> None:
+        self.now, self.tuner, self.cost = 0.0, tuner, cost
+
+    def __call__(self) -> float:
+        return self.now
+
+    def run(self, steps: int, stack_size: int, capacity: int = 300) -> None:
+        for _ in range(steps):
+            self.now += self.cost[self.tuner.mode()]
+            self.tuner.step(stack_size, capacity)
+
+
+@pytest.mark.parametrize(("on", "off", "expected"), [(0.8, 1.0, True), (1.0, 0.8, False), (0.99, 1.0, False)])
+def test_the_tuner_keeps_the_worker_only_where_it_is_faster(on, off, expected) -> None:
+    from staq_sb3.threads import OverlapTuner
+
+    tuner = OverlapTuner()
+    clock = FakeClock(tuner, {True: on, False: off})
+    tuner._clock = clock
+    clock.run(10, stack_size=0)  # learning has not started: nothing is timed
+    assert not tuner.measuring and not tuner.decisions
+    clock.run(4 * tuner.window + 1, stack_size=1)
+    assert tuner.decisions == [(1, expected, pytest.approx(on), pytest.approx(off))]
+    assert tuner.mode() == expected and not tuner.measuring
+
+
+def test_the_tuner_decides_again_as_the_stack_grows_and_once_full() -> None:
+    from staq_sb3.threads import OverlapTuner
+
+    tuner = OverlapTuner()
+    clock = FakeClock(tuner, {True: 1.0, False: 0.5})
+    tuner._clock = clock
+    for size in (1, 2, 3, 4, 10, 16, 64, 256, 299, 300, 300):
+        clock.run(4 * tuner.window + 2, stack_size=size)
+        if size == 3:
+            clock.cost = {True: 0.5, False: 1.0}  # from here on the worker pays
+    assert [d[0] for d in tuner.decisions] == [1, 4, 16, 64, 256, 300]
+    assert [d[1] for d in tuner.decisions] == [False, True, True, True, True, True]
+
+
+def test_a_window_with_a_policy_update_is_timed_again() -> None:
+    from staq_sb3.threads import OverlapTuner
+
+    tuner = OverlapTuner()
+    clock = FakeClock(tuner, {True: 0.8, False: 1.0})
+    tuner._clock = clock
+    clock.run(tuner.window // 2, stack_size=1)
+    clock.now += 1000.0  # a policy update in the first window (worker on) ...
+    tuner.interrupt()  # ... which StaQ reports
+    clock.run(4 * tuner.window, stack_size=1)
+    assert tuner.decisions[0][1] is True and tuner.decisions[0][2] == pytest.approx(0.8)
+
+
+def test_auto_overlap_decides_during_learn_and_changes_nothing_computed() -> None:
+    """A run with the worker's auto setting is the run without a worker, step for step."""
+    from staq_sb3 import StaQ, threads
+
+    if not threads.overlap_possible(th.device("cpu")):
+        pytest.skip("one core: no worker thread to decide on")
+    settings = dict(
+        learning_starts=50, batch_size=16, buffer_size=2000, policy_update_interval=100, memory_size=4, seed=1
+    )
+    auto = StaQ("MlpPolicy", "CartPole-v1", policy_kwargs=dict(net_arch=[16]), device="cpu", **settings)
+    auto._tuner.window = 20
+    auto.learn(700)
+    assert [d[0] for d in auto._tuner.decisions][:2] == [1, 4]
+    off = StaQ(
+        "MlpPolicy", "CartPole-v1", policy_kwargs=dict(net_arch=[16]), device="cpu", overlap_acting=False,
+        overlap_targets=False, **settings,
+    )  # fmt: skip
+    off.learn(700)
+    a, b = auto.policy.state_dict(), off.policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in a)
+    assert th.equal(auto.replay_buffer.next_logits, off.replay_buffer.next_logits)
