@@ -108,6 +108,8 @@ class LogitsCache:
         self._row_error: BaseException | None = None
         self._row_ready = threading.Event()
         self._row_ready.set()
+        self.stale_rows: set[int] = getattr(self, "stale_rows", set())
+        """Rows whose logits could not be computed (an interrupt, an error): to recompute before any read."""
 
     # -- rows written by the acting pipeline ---------------------------------------------------------------
     @property
@@ -119,6 +121,7 @@ class LogitsCache:
         """Set the logits of ``row`` ``(n_envs, n_actions)``."""
         self.wait_for_rows()
         self._next_logits[row] = th.as_tensor(logits, device=self.device)
+        self.stale_rows.discard(row)
 
     def begin_row(self, row: int) -> None:
         """``row``'s logits are being computed elsewhere: a read of that row waits for :meth:`finish_row`."""
@@ -129,12 +132,15 @@ class LogitsCache:
     def finish_row(self, row: int, logits: th.Tensor) -> None:
         """Write the logits of the row marked by :meth:`begin_row` (from any thread) and release its readers."""
         self._next_logits[row] = logits
+        self.stale_rows.discard(row)
         self._writing = None
         self._row_ready.set()
 
     def fail_row(self, row: int, error: BaseException) -> None:
-        """The logits of the marked row could not be computed: its readers raise ``error``."""
+        """The logits of ``row`` could not be computed (from any thread): the row is stale until rewritten."""
+        self.stale_rows.add(row)
         self._row_error = error
+        self._writing = None
         self._row_ready.set()
 
     def wait_for_rows(self, rows: np.ndarray | None = None) -> None:
@@ -143,8 +149,10 @@ class LogitsCache:
         if row is None or (rows is not None and not np.any(rows == row)):
             return
         self._row_ready.wait()
-        if self._row_error is not None:
-            raise RuntimeError(f"the logits of replay row {row} could not be computed") from self._row_error
+
+    def row_next_observations(self, row: int) -> np.ndarray | dict[str, np.ndarray]:
+        """The next observations of ``row``, ``(n_envs, *obs_shape)`` (a dict of them for Dict spaces)."""
+        raise NotImplementedError
 
     @property
     def next_logits(self) -> th.Tensor:
@@ -167,7 +175,7 @@ class LogitsCache:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._init_row_state()
+        self._init_row_state()  # keeps the stale rows
 
     def size(self) -> int:
         return self.buffer_size if self.full else self.pos
@@ -199,6 +207,9 @@ class LogitsCache:
     def _next_logits_of(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> th.Tensor:
         """The cached logits of the sampled (row, env) pairs, waiting for a row being written that was drawn."""
         self.wait_for_rows(batch_inds)
+        stale = self.stale_rows.intersection(np.asarray(batch_inds).tolist())
+        if stale:
+            raise RuntimeError(f"replay rows {sorted(stale)} have no logits yet (their computation was interrupted)")
         return self._next_logits[
             th.as_tensor(batch_inds, device=self.device), th.as_tensor(env_indices, device=self.device)
         ]
@@ -284,6 +295,11 @@ class LogitsReplayBuffer(LogitsCache, ReplayBuffer):
             return self.observations[(np.arange(n) + 1) % self.buffer_size]
         return self.next_observations[:n]
 
+    def row_next_observations(self, row: int) -> np.ndarray:
+        if self.optimize_memory_usage:
+            return self.observations[(row + 1) % self.buffer_size]
+        return self.next_observations[row]
+
     def samples_at(
         self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
     ) -> LogitsReplayBufferSamples:
@@ -314,6 +330,9 @@ class DictLogitsReplayBuffer(LogitsCache, DictReplayBuffer):
         """Next observations of every stored transition, ``{key: (size, n_envs, *shape)}``."""
         n = self.size()
         return {key: obs[:n] for key, obs in self.next_observations.items()}
+
+    def row_next_observations(self, row: int) -> dict[str, np.ndarray]:
+        return {key: obs[row] for key, obs in self.next_observations.items()}
 
     def samples_at(
         self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None

@@ -23,11 +23,15 @@ import time
 import warnings
 from typing import Any
 
+import torch as th
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecNormalize
 
 from staq_sb3.buffers import LogitsCache
 from staq_sb3.guards import ObservationStatistics, check_optimizer_state, observation_statistics, restored_on_error
+
+STALE = ("stale",)
+"""What ``_cache_statistics`` holds while the cache is not known to be the stack's (equal to no statistics)."""
 
 
 class CacheUpkeep:
@@ -48,30 +52,45 @@ class CacheUpkeep:
         statistics = observation_statistics(self._vec_normalize_env)
         return statistics != "live" and statistics == self._cache_statistics
 
+    def _repair_rows(self) -> None:
+        """Compute the logits of rows whose computation was interrupted (a Ctrl-C while acting, an error on the
+        worker thread) from the stack: one row of ``n_envs`` next states each."""
+        buffer = self.replay_buffer
+        if buffer is None or not buffer.stale_rows:
+            return
+        buffer.wait_for_rows()
+        for row in sorted(buffer.stale_rows):
+            obs = buffer._normalize_obs(buffer.row_next_observations(row), self._vec_normalize_env)
+            buffer.write_row(row, self.policy.logits(buffer._observations_to_torch(obs)).detach())
+
     def _rebuild_cache(self) -> None:
         """Recompute every cached logit from the stack, for the observation statistics of now (nothing while
-        they move at every step: the cache is not used then)."""
+        they move at every step: the cache is not used then). Interrupted, it leaves the cache marked stale."""
         statistics = observation_statistics(self._vec_normalize_env)
         if statistics == "live" or self.replay_buffer is None:
             self._cache_statistics = statistics
             return
+        self._cache_statistics = STALE
         start = time.perf_counter()
         rows_per_pass = max(16, 2**16 // max(1, len(self.actor)))  # bounds the activations of M networks
-        self.replay_buffer.next_logits = self.replay_buffer.recomputed_logits(
-            self.policy.logits, env=self._vec_normalize_env, chunk_size=rows_per_pass
-        )
+        with th.no_grad():
+            logits = self.replay_buffer.recomputed_logits(
+                self.policy.logits, env=self._vec_normalize_env, chunk_size=rows_per_pass
+            )
+        self.replay_buffer.next_logits = logits
+        self.replay_buffer.stale_rows.clear()
         self._cache_statistics = statistics
-        self.replay_buffer.stamp = self._stack_stamp()
         if self.verbose >= 1 and self.replay_buffer.size() > 0:
             elapsed = time.perf_counter() - start
             print(f"StaQ: recomputed the logits of {self.replay_buffer.size()} replay rows in {elapsed:.1f} s")
 
-    def _stack_stamp(self) -> tuple[int, int, float]:
-        """Tells stacks apart: the policy updates made, the networks held, a checksum of the newest one."""
-        if len(self.actor) == 0:
-            return self._n_policy_updates, 0, 0.0
-        newest = self.actor.stored(slice(self.actor.newest_slot, self.actor.newest_slot + 1))
-        return self._n_policy_updates, len(self.actor), float(next(iter(newest.values())).double().sum())
+    def _stack_stamp(self) -> tuple[int, int, float, float]:
+        """Tells stacks apart: the policy updates made, the networks held, checksums of their weights and of
+        every tensor they store."""
+        n = len(self.actor)
+        stored = self.actor.stored(slice(0, n))
+        checksum = sum(float(t.double().sum()) for t in stored.values() if t.is_floating_point())
+        return self._n_policy_updates, n, float(self.actor.slot_weights.double().sum()), checksum
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
@@ -102,24 +121,41 @@ class CacheUpkeep:
             params["policy"] = self.policy.check_state_dict(params["policy"], strict=exact_match)
         if "policy.optimizer" in params:
             check_optimizer_state(self.policy.optimizer, params["policy.optimizer"])
-        with restored_on_error(self.policy, self.policy.optimizer):
-            super().set_parameters(params, exact_match=exact_match, device=device)  # type: ignore[misc]
+        previous, self._cache_statistics = self._cache_statistics, STALE
+        try:
+            with restored_on_error(self.policy, self.policy.optimizer):
+                super().set_parameters(params, exact_match=exact_match, device=device)  # type: ignore[misc]
+        except BaseException:
+            self._cache_statistics = previous  # nothing was loaded
+            raise
         self._acting.forget()
-        if self.replay_buffer is not None and self.replay_buffer.size() > 0:
-            self._rebuild_cache()
+        self._rebuild_cache()
 
     def load_replay_buffer(self, path: str | pathlib.Path | Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer`` after checking that the buffer fits (:class:`~staq_sb3.guards.DataGuards`);
         the cached logits move to this model's device, and are recomputed if they were saved for another stack."""
-        super().load_replay_buffer(path, truncate_last_traj)  # type: ignore[misc]
+        self._acting.join()
+        own, previous = self.replay_buffer, self._cache_statistics
+        self._cache_statistics = STALE  # until the new buffer is known to hold this stack's logits
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)  # type: ignore[misc]
+        except BaseException:
+            if self.replay_buffer is own:
+                self._cache_statistics = previous  # refused: the model's own buffer is still in place
+            raise
         assert self.replay_buffer is not None
         self.replay_buffer.next_logits = self.replay_buffer.next_logits.to(self.policy.device)
-        if getattr(self.replay_buffer, "stamp", None) != self._stack_stamp():
+        stamp = getattr(self.replay_buffer, "stamp", None)  # none on a buffer saved before 0.2.0
+        stack, statistics = stamp if isinstance(stamp, tuple) and len(stamp) == 2 else (None, STALE)
+        if stack == self._stack_stamp():
+            self._cache_statistics = statistics  # this stack's logits, computed under these statistics
+        else:
             self._rebuild_cache()
 
     def save_replay_buffer(self, path: str | pathlib.Path | Any) -> None:
-        """SB3's ``save_replay_buffer``, with a stamp of the stack its logits belong to."""
+        """SB3's ``save_replay_buffer``, with a stamp of the stack and the observation statistics of its logits."""
         self._acting.join()
         if self.replay_buffer is not None:
-            self.replay_buffer.stamp = self._stack_stamp()
+            self._repair_rows()
+            self.replay_buffer.stamp = (self._stack_stamp(), self._cache_statistics)
         super().save_replay_buffer(path)  # type: ignore[misc]

@@ -72,7 +72,8 @@ def observation_statistics(env: VecNormalize | None) -> ObservationStatistics:
 
 
 def check_optimizer_state(optimizer: th.optim.Optimizer, state: dict[str, Any]) -> None:
-    """Refuse (``ValueError``) an optimizer state of other parameter groups, before anything is written."""
+    """Refuse (``ValueError``) an optimizer state of other parameter groups, or whose per-parameter tensors
+    (Adam's moments, ...) have other shapes than the parameters', before anything is written."""
     groups, saved = optimizer.param_groups, state.get("param_groups", [])
     sizes, saved_sizes = [len(g["params"]) for g in groups], [len(g["params"]) for g in saved]
     if sizes != saved_sizes:
@@ -80,6 +81,20 @@ def check_optimizer_state(optimizer: th.optim.Optimizer, state: dict[str, Any]) 
             f"the optimizer state does not fit this model: parameter groups of {saved_sizes} tensors, "
             f"this model's have {sizes}"
         )
+    params = [p for g in groups for p in g["params"]]
+    ids = [i for g in saved for i in g["params"]]
+    for index, entries in state.get("state", {}).items():
+        if index not in ids:
+            raise ValueError(
+                f"the optimizer state does not fit this model: state of parameter {index}, not in its groups"
+            )
+        param = params[ids.index(index)]
+        for key, value in entries.items():
+            if isinstance(value, th.Tensor) and value.dim() > 0 and value.shape != param.shape:
+                raise ValueError(
+                    f"the optimizer state does not fit this model: {key} of parameter {index} has shape "
+                    f"{tuple(value.shape)}, the parameter {tuple(param.shape)}"
+                )
 
 
 @contextlib.contextmanager
@@ -136,6 +151,16 @@ def first_non_finite(name: str, value: Any) -> tuple[str, tuple[int, ...], Any] 
     return entry, index, array[index].item()
 
 
+def as_stored(value: Any, space: spaces.Space) -> Any:
+    """``value`` in the dtype the replay buffer stores for ``space`` (a Box's dtype; a dict key by key)."""
+    if isinstance(space, spaces.Dict) and isinstance(value, dict):
+        return {key: as_stored(v, space.spaces[key]) if key in space.spaces else v for key, v in value.items()}
+    if isinstance(space, spaces.Box) and np.issubdtype(space.dtype, np.floating):
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.asarray(value).astype(space.dtype)
+    return value
+
+
 def check_observation(observation: Any) -> None:
     """``predict``'s input: a ``ValueError`` naming the first NaN or inf entry, if any."""
     found = first_non_finite("observation", observation)
@@ -177,8 +202,9 @@ class DataGuards:
         self._refuse_non_finite("observation", "observation", new_obs, None)
         for i in np.flatnonzero(dones):
             final = infos[i].get("terminal_observation")
-            if final is not None:
-                self._refuse_non_finite("final observation", f'infos[{i}]["terminal_observation"]', final, int(i))
+            if final is not None:  # as the buffer will store it (a float64 value may be inf in float32)
+                stored = as_stored(final, self.observation_space)
+                self._refuse_non_finite("final observation", f'infos[{i}]["terminal_observation"]', stored, int(i))
 
     @property
     def _reward_scale(self) -> float:

@@ -135,21 +135,24 @@ class StaQPolicy(BasePolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
-        self._check_features_extractor()
+        sample = self._check_features_extractor()
         # Iteration 0's critic outputs exactly 0, so the first policy is uniform (SPEC Sec. 5)
         last = self.q_net.q_net[-1]
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
         template = PreprocessedQNet(self.q_net)
         self.twin_targets = TwinTargets(template, self.n_actions).to(self.device)
+        self.actor = QStack(template, self.n_actions, self.memory_size, self.stack_dtype).to(self.device)
+        for stack in (self.twin_targets, self.actor):
+            stack.probe(self.q_net, self.preprocess(sample))  # vmap may not batch a custom extractor
         for _ in range(2):
             self.twin_targets.update(self.q_net)
-        self.actor = QStack(template, self.n_actions, self.memory_size, self.stack_dtype).to(self.device)
         self.optimizer = self.optimizer_class(self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     @th.no_grad()
-    def _check_features_extractor(self) -> None:
-        """The extractor must map ``n`` observations to ``(n, features_dim)`` at every call (two probes)."""
+    def _check_features_extractor(self) -> PyTorchObs:
+        """The extractor must map ``n`` observations to ``(n, features_dim)`` at every call (two probes); returns
+        the last probe's batch (for :meth:`~staq_sb3.stacked.QStack.probe`)."""
         extractor = self.q_net.features_extractor
         was_training = extractor.training
         extractor.train(False)
@@ -171,6 +174,7 @@ class StaQPolicy(BasePolicy):
                     )
         finally:
             extractor.train(was_training)
+        return obs
 
     # -- state dicts: a refused file changes nothing -----------------------------------------------------
     def converted_state_dict(self, state_dict: Mapping[str, th.Tensor]) -> dict[str, th.Tensor]:

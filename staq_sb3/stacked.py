@@ -15,7 +15,9 @@ is ``xi = sum_j w_j Q_j``. Two things are kept apart:
     spaces, ...) then an MLP head: batched products, the native kernel (:mod:`staq_sb3.kernels`) on CPU;
   - :class:`ConvMLPEvaluator`: a conv body of a known forward (``NatureCNN``, ``MinAtarCNN``) then linear
     layers, without ``vmap``;
-  - :class:`VmapEvaluator`: anything else, ``torch.func.vmap`` of ``functional_call`` on the template.
+  - :class:`VmapEvaluator`: anything else, ``torch.func.vmap`` of ``functional_call`` on the template;
+  - :class:`LoopEvaluator`: what ``vmap`` cannot batch (recurrent layers, data-dependent branches), one
+    ``functional_call`` per slot (:meth:`QStack.probe` picks it).
 
 :class:`TwinTargets` is the critic's pair of hard-updated target networks, a ring of two.
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 import copy
 import itertools
 import numbers
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -257,14 +260,34 @@ class VmapEvaluator:
         return out[0] if len(out) == 1 else th.cat(out)
 
 
+class LoopEvaluator(VmapEvaluator):
+    """Any network ``vmap`` cannot batch (a recurrent layer, a data-dependent branch, ``.item()``): one
+    ``functional_call`` of the template per slot. Exact, and as slow as ``M`` separate forward passes."""
+
+    def __call__(self, stored: Stored, x: StackInput) -> th.Tensor:
+        names = list(stored)
+        out = []
+        for j in range(stored[names[0]].shape[0]):
+            views = {}
+            for name in names:
+                t = _as_float32(stored[name][j])
+                views[name] = t.T if name in self.transposed else t
+            params = {k: views[k] for k in names[: self.n_params]}
+            buffers = {k: views[k] for k in names[self.n_params :]}
+            out.append(self._network(params, buffers, x))
+        return th.stack(out)
+
+
 def evaluators(template: nn.Module, chunk_size: int = 8192) -> dict[str, Evaluator]:
-    """The strategies that can evaluate stacks of ``template``, fastest first (``vmap`` always can)."""
+    """The strategies that can evaluate stacks of ``template``, fastest first (``loop`` always can; ``vmap`` can
+    for most networks, :meth:`QStack.probe` finds out)."""
     transposed = frozenset(f"{name}.weight" for name, m in template.named_modules() if isinstance(m, nn.Linear))
     n_params = sum(1 for _ in template.parameters())
     found: dict[str, Evaluator | None] = {
         "mlp": MLPEvaluator.of(template),
         "conv": ConvMLPEvaluator.of(template, chunk_size),
         "vmap": VmapEvaluator(template, transposed, n_params, chunk_size),
+        "loop": LoopEvaluator(template, transposed, n_params, chunk_size),
     }
     return {name: e for name, e in found.items() if e is not None}
 
@@ -322,7 +345,7 @@ class QStack(nn.Module):
         self._template = template.to("meta")  # only the modules' code: its tensors live here, with a slot dim
         self._evaluators = evaluators(self._template, chunk_size)
         self.evaluator_name = next(iter(self._evaluators))
-        """Which strategy evaluates the stack (``"mlp"``, ``"conv"`` or ``"vmap"``; :meth:`use` changes it)."""
+        """Which strategy evaluates the stack (``"mlp"``, ``"conv"``, ``"vmap"`` or ``"loop"``; :meth:`use`)."""
         self.train(False)
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -339,6 +362,26 @@ class QStack(nn.Module):
     @property
     def available_evaluators(self) -> tuple[str, ...]:
         return tuple(self._evaluators)
+
+    def probe(self, q_net: nn.Module, x: StackInput) -> None:
+        """Evaluate ``q_net`` (staged, on a sample batch ``x``) with the chosen strategy; where ``vmap`` cannot batch
+        the network, use ``loop`` instead (with a warning: each slot is then a forward pass of its own)."""
+        staged = self.stage(q_net)
+        try:
+            with th.no_grad():
+                self.staged_q_values(staged, x)
+        except Exception as error:  # vmap's batching rules (RuntimeError), data-dependent control flow, ...
+            if self.evaluator_name != "vmap":
+                raise
+            warnings.warn(
+                f"staq_sb3: torch.func.vmap cannot batch the stored {type(self._template).__name__} networks "
+                f"({type(error).__name__}: {str(error).splitlines()[0][:200]}); they are evaluated one by one",
+                UserWarning,
+                stacklevel=3,
+            )
+            self.use("loop")
+            with th.no_grad():
+                self.staged_q_values(staged, x)  # and loop must work: the network itself runs on x
 
     def use(self, evaluator: str) -> None:
         """Evaluate with another available strategy (``vmap`` always is; benchmarks and tests compare them)."""
@@ -497,6 +540,14 @@ class QStack(nn.Module):
                 f"pos={int(pos)} is invalid: a stack holding count={int(count)} < capacity={self.capacity} "
                 f"networks writes next at pos=count"
             )
+        weights = state_dict.get(prefix + "slot_weights")
+        if count is not None and weights is not None and weights.shape == (self.capacity,):
+            if int(count) < self.capacity and bool((weights[int(count) :] != 0).any()):
+                raise ValueError(
+                    f"count={int(count)} is invalid: slots beyond it hold non-zero weights (a stack of more networks)"
+                )
+            if not bool(th.isfinite(weights).all()):
+                raise ValueError("slot_weights is invalid: it holds NaN or inf")
         converted = self.converted_state_dict(state_dict, prefix)
         own = self.state_dict()
         for key, value in own.items():
@@ -553,6 +604,13 @@ class TwinTargets(QStack):
 
     def __init__(self, template: nn.Module, n_actions: int) -> None:
         super().__init__(template, n_actions, capacity=2)
+
+    def check_state_dict(self, state_dict: Mapping[str, th.Tensor], prefix: str = "") -> None:
+        """As :meth:`QStack.check_state_dict`; the targets are always two networks (``count`` 2)."""
+        count = state_dict.get(prefix + "count")
+        if count is not None and int(count) != 2:
+            raise ValueError(f"count={int(count)} is invalid: twin targets hold two networks")
+        super().check_state_dict(state_dict, prefix)
 
     def update(self, q_net: nn.Module) -> None:
         """Hard update: ``q_net`` overwrites the older snapshot."""

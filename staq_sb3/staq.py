@@ -373,6 +373,7 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
     def _minibatches(self, n: int, batch_size: int, tau: float) -> Any:
         """``n`` minibatches and their TD targets (the acting pipeline gathers them, ahead where it may)."""
         buffer, env = self.replay_buffer, self._vec_normalize_env
+        self._repair_rows()  # rows whose logits an interrupt left uncomputed
         cached = self._cache_is_current()  # else xi(s') from the stack itself
         start = self._n_updates
 
@@ -426,13 +427,14 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         """End of iteration k: plan the EPMD step (M = the stack's capacity), refresh the cache with it, apply it
         to the stack. Atomic: an interrupt or an error before the commit leaves stack and cache as they were."""
         self._acting.join()  # the worker must not read the stack while it changes
+        self._repair_rows()
         self._tuner.interrupt()  # this step is not a typical one to time
         tau_bar, tau = self.scaled_ent_weight, self.ent_weight  # this iteration's, before it ends
         plan = self.actor.plan(tau=tau, eta=self.kl_weight, weight_correction=self.weight_correction)
         staged = self.actor.stage(self.q_net)  # Q^k as the stack will hold it
         incremental = self._cache_is_current()
         rows = self._diagnostic_rows()
-        before = self.replay_buffer.next_logits[rows] if incremental else None
+        before = self.replay_buffer.next_logits[rows] if incremental and rows is not None else None
         logits = None
         if incremental:
             oldest = self.actor.oldest_slot if plan.evicts else 0
@@ -464,9 +466,11 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
             self.logger.record("train/kl", float((log_p_new.exp() * (log_p_new - log_p_old)).sum(-1).mean()))
             self.logger.record("train/policy_entropy", float(-(log_p_new.exp() * log_p_new).sum(-1).mean()))
 
-    def _diagnostic_rows(self, n: int = 1024) -> tuple[th.Tensor, th.Tensor]:
-        """A replay batch (row, env) of stored next states on which the KL and entropy are logged."""
+    def _diagnostic_rows(self, n: int = 1024) -> tuple[th.Tensor, th.Tensor] | None:
+        """A replay batch (row, env) of stored next states on which the KL and entropy are logged (None: empty)."""
         size, n_envs = self.replay_buffer.size(), self.replay_buffer.n_envs
+        if size == 0:  # e.g. a model loaded without its buffer, on the step an update is due
+            return None
         rows = np.random.randint(0, size, n), np.random.randint(0, n_envs, n)
         return th.as_tensor(rows[0], device=self.device), th.as_tensor(rows[1], device=self.device)
 

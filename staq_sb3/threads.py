@@ -310,7 +310,11 @@ class ActingPipeline:
         self.join()
         row = buffer.newest_row
         if not overlap:
-            self._logits, stored = next_state_logits(logits, new_obs, terminal, ended)
+            try:
+                self._logits, stored = next_state_logits(logits, new_obs, terminal, ended)
+            except BaseException as error:  # an interrupt mid-forward: the row is recomputed before any read
+                buffer.fail_row(row, error)
+                raise
             buffer.write_row(row, stored)
             return
         new_obs = copy_observations(new_obs)
@@ -325,20 +329,25 @@ class ActingPipeline:
             return acting
 
         buffer.begin_row(row)
-        self._logits = self._worker.submit(job)
+        try:
+            self._logits = self._worker.submit(job)
+        except BaseException as error:  # nothing will write the row
+            buffer.fail_row(row, error)
+            raise
 
     def acting_logits(self, logits: LogitsFunction, obs: Observations) -> th.Tensor:
         """``xi`` of ``obs`` (the last observation): the pipeline's result, waited for, or computed now."""
-        if isinstance(self._logits, Future):
-            self._logits = self._logits.result()
+        self.join()
         if self._logits is None:
             self._logits = logits(obs)
         return self._logits
 
     def join(self) -> None:
-        """Wait for the pending forward pass (its error, if any, is raised here)."""
+        """Wait for the pending forward pass; its error, if any, is raised here, once (the next call computes
+        anew; the buffer row it was for is stale until recomputed)."""
         if isinstance(self._logits, Future):
-            self._logits = self._logits.result()
+            future, self._logits = self._logits, None
+            self._logits = future.result()
 
     def forget(self) -> None:
         """Drop the acting logits (after waiting): the stack or the observation changed."""

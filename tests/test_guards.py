@@ -271,3 +271,48 @@ def test_mdqn_load_overrides_go_through_its_rules(tmp_path):
     make("StaQ", "CartPole-v1").save(tmp_path / "staq")
     with pytest.raises(ValueError, match="not a MDQN model"):
         MDQN.load(tmp_path / "staq.zip")
+
+
+class FinalObservationOverflow(gym.Wrapper):
+    """CartPole whose terminal observation holds 1e39: finite in float64, inf in the buffer's float32."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            obs = obs.astype(np.float64)
+            obs[0] = 1e39
+        return obs, reward, terminated, truncated, info
+
+
+def test_a_final_observation_that_is_inf_in_float32_is_refused():
+    env = DummyVecEnv([lambda: Monitor(FinalObservationOverflow(gym.make("CartPole-v1")))])
+    with pytest.raises(ValueError, match=r'infos\[0\]\["terminal_observation"\]\[0\]=inf is invalid'):
+        make("StaQ", env, seed=0).learn(500)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("twin_targets.count", 0, "twin targets hold two networks"),
+        ("actor.count", 1, "slots beyond it hold non-zero weights"),
+    ],
+)
+def test_set_parameters_refuses_a_consistent_looking_but_corrupt_stack(key, value, message):
+    model = make("StaQ", "CartPole-v1", seed=0).learn(200)
+    state = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    corrupt = dict(state)
+    corrupt[key] = th.tensor(value)
+    if key == "actor.count":
+        corrupt["actor.pos"] = th.tensor(value)
+    with pytest.raises(ValueError, match=message):
+        model.set_parameters({"policy": corrupt}, exact_match=False)
+    assert all(th.equal(model.policy.state_dict()[k], v) for k, v in state.items())
+
+
+def test_set_parameters_refuses_an_optimizer_state_of_other_shapes():
+    model = make("StaQ", "CartPole-v1", seed=0).learn(200)
+    optimizer = model.policy.optimizer.state_dict()
+    bad = {"state": {k: dict(v) for k, v in optimizer["state"].items()}, "param_groups": optimizer["param_groups"]}
+    bad["state"][0]["exp_avg"] = th.zeros(3, 3)
+    with pytest.raises(ValueError, match=r"exp_avg of parameter 0 has shape \(3, 3\)"):
+        model.set_parameters({"policy": model.policy.state_dict(), "policy.optimizer": bad})

@@ -313,3 +313,24 @@ def test_sb3s_own_image_like_input_test_passes_for_staq(normalize_images):
             StaQ("CnnPolicy", vec_env, **kwargs).learn(128)
     else:
         StaQ("CnnPolicy", vec_env, **kwargs).learn(128)
+
+
+def test_an_extractor_vmap_cannot_batch_is_evaluated_slot_by_slot():
+    """A GRU extractor: vmap has no batching rule for it, so the stacks use the loop evaluator (with a warning)."""
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class GRUExtractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space: spaces.Box) -> None:
+            super().__init__(observation_space, features_dim=8)
+            self.gru = nn.GRU(1, 8, batch_first=True)
+
+        def forward(self, observations: th.Tensor) -> th.Tensor:
+            return self.gru(observations.unsqueeze(-1))[0][:, -1]
+
+    with pytest.warns(UserWarning, match="vmap cannot batch"):
+        model = StaQ("MlpPolicy", TinyEnv(VECTOR), **FAST, policy_kwargs={"features_extractor_class": GRUExtractor})
+    assert model.actor.evaluator_name == model.twin_targets.evaluator_name == "loop"
+    model.learn(90)
+    obs = stored_next_observations(model)
+    cached = model.replay_buffer.next_logits[: model.replay_buffer.size(), 0]
+    assert_within(cached, direct_logits_and_bound(model, obs)[1], n_updates_bound(model, obs), "cache")

@@ -601,3 +601,107 @@ def test_live_vecnormalize_statistics_make_every_target_use_the_stack_itself():
         model.learn(650)
     assert model._n_policy_updates == 6 and len(seen) == model._n_updates
     assert max(seen) == 0.0  # the very logits of the stack on the sampled (normalised) next states
+
+
+# -- what the review of the redesign found (interrupts while acting, rebuilds, stamps, resumed checkpoints) --------
+@pytest.mark.parametrize("overlap", [False, True])
+def test_an_interrupted_or_failed_acting_pass_leaves_a_stale_row_that_is_recomputed(overlap):
+    model = model_with_data(overlap_acting=overlap)
+    calls = {"n": 0}
+    logits_of = model._logits_of
+
+    def failing(obs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt if not overlap else RuntimeError("a transient failure on the worker")
+        return logits_of(obs)
+
+    model._logits_of = failing
+    with pytest.raises(KeyboardInterrupt if not overlap else RuntimeError):
+        model.learn(200, reset_num_timesteps=False)
+    stale = model.replay_buffer.stale_rows
+    # off: the row is stale; on: the gradient step that followed the failed job may have recomputed it already
+    assert stale == {model.replay_buffer.newest_row} if not overlap else stale <= {model.replay_buffer.newest_row}
+    model.save_replay_buffer("/tmp/staq-stale-buffer")  # repaired first: the saved buffer is whole
+    assert not model.replay_buffer.stale_rows
+    model.replay_buffer.stale_rows.add(model.replay_buffer.newest_row)
+    model.learn(300, reset_num_timesteps=False)  # and learning goes on, the row recomputed
+    assert not model.replay_buffer.stale_rows
+    assert_cache_is_the_stack(model)
+
+
+def test_a_submit_interrupted_before_the_worker_took_the_job_does_not_hang_the_buffer():
+    model = model_with_data(overlap_acting=True)
+    submit = model._acting.worker.submit
+    model._acting.worker.submit = lambda *args: (_ for _ in ()).throw(KeyboardInterrupt)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(100, reset_num_timesteps=False)
+    model._acting.worker.submit = submit
+    model.save_replay_buffer("/tmp/staq-submit-buffer")  # no row is waited for forever
+    model.learn(200, reset_num_timesteps=False)
+    assert_cache_is_the_stack(model)
+
+
+@pytest.mark.parametrize("where", ["set_parameters", "load_replay_buffer"])
+def test_an_interrupted_rebuild_leaves_the_cache_marked_stale_and_it_is_rebuilt(tmp_path, where):
+    donor = StaQ("MlpPolicy", "CartPole-v1", seed=1, **FAST).learn(850)
+    donor.save(tmp_path / "donor")
+    donor.save_replay_buffer(tmp_path / "buffer")
+    model = model_with_data()
+    recomputed = model.replay_buffer.recomputed_logits
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    model.replay_buffer.recomputed_logits = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        if where == "set_parameters":
+            model.set_parameters(str(tmp_path / "donor.zip"))
+        else:
+            type(model.replay_buffer).recomputed_logits = lambda self, *a, **k: interrupted()
+            try:
+                model.load_replay_buffer(tmp_path / "buffer")
+            finally:
+                type(model.replay_buffer).recomputed_logits = type(donor.replay_buffer).__mro__[1].recomputed_logits
+    if where == "set_parameters":
+        model.replay_buffer.recomputed_logits = recomputed
+    assert not model._cache_is_current()  # known stale: targets come from the stack until it is rebuilt
+    model.learn(300, reset_num_timesteps=False)
+    assert model._cache_is_current()
+    assert_cache_is_the_stack(model)
+
+
+def test_a_checkpoint_saved_on_the_step_an_update_is_due_resumes_without_its_buffer(tmp_path):
+    model = StaQ("MlpPolicy", "CartPole-v1", seed=0, **FAST).learn(
+        FAST["learning_starts"] + FAST["policy_update_interval"]
+    )
+    model.save(tmp_path / "checkpoint")  # CheckpointCallback's default: no replay buffer
+    loaded = StaQ.load(tmp_path / "checkpoint", env=gym.make("CartPole-v1"))
+    loaded.learn(300, reset_num_timesteps=False)
+    assert loaded._n_policy_updates >= 3
+
+
+def test_a_replay_buffer_of_other_observation_statistics_gets_its_logits_rebuilt(tmp_path):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=1, seed=0), norm_reward=False)
+    with pytest.warns(UserWarning):
+        model = StaQ("MlpPolicy", env, seed=0, **FAST).learn(500)
+    env.training = False
+    model.learn(200, reset_num_timesteps=False)
+    model.save_replay_buffer(tmp_path / "s1")
+    env.obs_rms.mean += 0.3  # other statistics
+    model.learn(5, reset_num_timesteps=False)  # the cache follows them
+    model.load_replay_buffer(tmp_path / "s1")  # a buffer of the same stack, but of the old statistics
+    model.learn(5, reset_num_timesteps=False)
+    assert_vecnormalized_cache_exact(model, env)
+
+
+def test_parameters_of_an_earlier_stack_then_a_later_buffer_rebuild_the_cache(tmp_path):
+    model = model_with_data()
+    model.save(tmp_path / "early")
+    model.learn(300, reset_num_timesteps=False)
+    model.save_replay_buffer(tmp_path / "late")
+    model.set_parameters(str(tmp_path / "early.zip"))
+    model.load_replay_buffer(tmp_path / "late")
+    assert_cache_is_the_stack(model)
