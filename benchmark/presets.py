@@ -1,9 +1,11 @@
-"""Named benchmark grids: ``smoke``, ``cpu``, ``minatar-cnn``, ``beyond-cpu``, ``paper``, ``ablation-m``, ``ablation-m-cpu``.
+"""Named benchmark grids: ``smoke``, ``cpu``, ``cpu-staq-paper``, ``minatar-cnn``, ``beyond-cpu``, ``paper``,
+``ablation-m``, ``ablation-m-cpu``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
 :func:`benchmark.grid.expand_grid`). The ``paper`` and ``ablation-m`` presets add none: they are the
-paper's protocol (SPEC Sec. 10) as the config files define it. the others shrink the budgets
+paper's protocol (SPEC Sec. 10) as the config files define it; ``cpu-staq-paper`` adds none either (StaQ's paper
+configuration at the ``cpu`` preset's budget). The others shrink the budgets
 that are counted in environment steps (learning starts, policy update interval, entropy decay,
 exploration decay, rollout length) so that short runs still learn something.
 """
@@ -159,6 +161,20 @@ PRESETS: dict[str, Preset] = {
             eval_freq=5_000,
             eval_episodes=10,
             overrides=CPU_OVERRIDES,
+        ),
+        # StaQ with hyperparams/staq.yml as it is (paper Table 5: M=300, a policy update every 5000 steps, scaled
+        # entropy 2.0 -> 0.4 over 500K steps; learning_starts, which the paper does not give, the class default):
+        # 29 policy updates in 150K steps, the stack never fills and the scaled entropy weight stays above 1.5
+        Preset(
+            name="cpu-staq-paper",
+            description="StaQ at its paper configuration (no overrides) beside the cpu preset: CartPole-v1, "
+            "Acrobot-v1, 3 seeds, 150K steps",
+            algos=("staq",),
+            envs=("CartPole-v1", "Acrobot-v1"),
+            seeds=(0, 1, 2),
+            steps=150_000,
+            eval_freq=5_000,
+            eval_episodes=10,
         ),
         Preset(
             name="minatar-cnn",

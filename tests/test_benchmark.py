@@ -227,6 +227,25 @@ def test_cpu_memory_ablation_fills_every_stack_and_runs_with_it_full() -> None:
         assert updates - int(params["memory_size"]) >= updates // 5, (job.label, updates)
 
 
+def test_cpu_staq_paper_preset_runs_staqs_config_file_unchanged_at_the_cpu_budget() -> None:
+    import yaml
+
+    preset, cpu = get_preset("cpu-staq-paper"), get_preset("cpu")
+    jobs = preset.jobs()
+    assert {job.label for job in jobs} == {"staq"} and preset.envs == ("CartPole-v1", "Acrobot-v1")
+    assert preset.seeds == (0, 1, 2) and not preset.overrides and all(not job.hyperparams for job in jobs)
+    assert (preset.steps, preset.eval_freq, preset.eval_episodes) == (cpu.steps, cpu.eval_freq, cpu.eval_episodes)
+    # what the jobs run is the config file: the paper's Table 5 (classic column) on both envs
+    config = yaml.safe_load(job_conf_file(jobs[0]).read_text())
+    for env in preset.envs:
+        entry = {**config["CartPole-v1"], **config[env]}
+        assert (entry["memory_size"], entry["policy_update_interval"]) == (300, 5000)
+        assert (entry["ent_weight_initial"], entry["ent_weight_final"], entry["ent_decay_steps"]) == (2.0, 0.4, 500_000)
+        assert "learning_starts" not in entry  # the paper gives none for StaQ: the class default
+    # a job of this preset is not a job of the cpu preset (another identity, another folder)
+    assert not {job.relpath for job in jobs} & {job.relpath for job in cpu.jobs()}
+
+
 def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> None:
     args = bench_run.parse_args(["--preset", "smoke", "--envs", "CartPole-v1", "--steps", "500", "--out", "x",
                                  "--hyperparams", "ppo.n_epochs:2", "gamma:0.9"])  # fmt: skip
