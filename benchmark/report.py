@@ -39,6 +39,8 @@ import socket
 import sys
 import uuid
 import warnings
+import zipfile
+import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -137,13 +139,19 @@ class RunRecord:
 def read_evaluations(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(timesteps (n_evals,), mean return per evaluation (n_evals,))`` from an EvalCallback ``evaluations.npz``.
 
-    :raises ValueError: malformed file (missing keys, mismatched lengths, no evaluation)
+    :raises ValueError: a damaged file (empty, truncated, not an npz) or a malformed one (missing keys,
+        mismatched lengths, no evaluation); the message names the file
     """
-    with np.load(path) as data:
-        if "timesteps" not in data or "results" not in data:
-            raise ValueError(f"{path}: expected keys 'timesteps' and 'results', found {sorted(data.keys())}")
-        timesteps = np.asarray(data["timesteps"], dtype=np.int64).reshape(-1)
-        results = np.asarray(data["results"], dtype=np.float64)
+    try:
+        with np.load(path) as data:
+            if "timesteps" not in data or "results" not in data:
+                raise ValueError(f"{path}: expected keys 'timesteps' and 'results', found {sorted(data.keys())}")
+            timesteps = np.asarray(data["timesteps"], dtype=np.int64).reshape(-1)
+            results = np.asarray(data["results"], dtype=np.float64)
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, ValueError) as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: damaged ({type(exc).__name__}: {exc})") from exc
     returns = results.reshape(len(results), -1).mean(axis=1) if results.size else np.zeros(0)
     if len(timesteps) != len(returns) or len(timesteps) == 0:
         raise ValueError(f"{path}: {len(timesteps)} timesteps for {len(returns)} evaluations")

@@ -745,6 +745,30 @@ def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run:
     assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
 
 
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "truncated member"])
+def test_a_damaged_evaluations_file_is_noted_and_skipped_and_the_report_is_still_written(
+    hand_made_run: Path, damage: str
+) -> None:
+    _write_run(hand_made_run, "trpo", "CartPole-v1", 0, [100, 200, 300], [1, 2, 3])
+    (path,) = hand_made_run.glob("jobs/CartPole-v1/trpo/*/zoo/**/evaluations.npz")
+    data = path.read_bytes()
+    damaged = {
+        "truncated": data[: len(data) // 2],  # the zip's central directory is gone: BadZipFile
+        "empty": b"",  # EOFError
+        "garbage": b"not an npz file at all" * 10,
+        # the central directory kept, a member's bytes cut: the error comes when the array is read
+        "truncated member": data[:40] + data[-200:],
+    }[damage]
+    path.write_bytes(damaged)
+    records, notes = report.load_run(hand_made_run)
+    assert "trpo" not in {r.job.label for r in records} and len(records) == 10  # the other jobs are all read
+    (note,) = [n for n in notes if "trpo" in n]
+    assert "evaluations.npz" in note
+    written = report.write_report(hand_made_run)
+    text = Path(written["report_md"]).read_text()
+    assert "trpo" in text.split("## Notes")[1] and "| CartPole-v1 | staq |" in text
+
+
 def test_report_cli_errors_clearly_on_a_directory_without_jobs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
