@@ -228,8 +228,9 @@ def find_evaluations(directory: Path) -> Path | None:
     return found[-1] if found else None
 
 
-SOURCE_PATHS = ("staq_sb3", "hyperparams", "benchmark", "setup.cfg")
-"""What a job's result depends on in the source tree (``git status`` of these decides ``dirty``)."""
+SOURCE_PATHS = ("staq_sb3", "hyperparams", "benchmark", "setup.cfg", ":(exclude)benchmark/results")
+"""What a job's result depends on in the source tree (``git status`` of these decides ``dirty``): the
+committed results under ``benchmark/results`` are not code, and results being added there are no change."""
 
 
 def source_version(root: Path = PROJECT_ROOT) -> dict[str, Any]:

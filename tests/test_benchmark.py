@@ -293,7 +293,12 @@ def test_source_version_sees_uncommitted_changes_and_trees_without_git(tmp_path:
     head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert source_version(repo) == {"commit": head, "dirty": False}
     (repo / "notes.txt").write_text("not source\n")  # outside SOURCE_PATHS: still clean
+    (repo / "benchmark" / "results" / "block").mkdir(parents=True)  # results being added: not code
+    (repo / "benchmark" / "results" / "block" / "baseline.json").write_text("{}\n")
     assert source_version(repo)["dirty"] is False
+    (repo / "benchmark" / "run.py").write_text("b = 1\n")
+    assert source_version(repo)["dirty"] is True
+    (repo / "benchmark" / "run.py").unlink()
     (repo / "staq_sb3" / "x.py").write_text("a = 2\n")
     assert source_version(repo) == {"commit": head, "dirty": True}
 
