@@ -4,10 +4,15 @@ Reads the ``evaluations.npz`` of every complete job (``DONE.json``) under ``RUN_
 EvalCallback: ``timesteps`` ``(n_evals,)`` and ``results`` ``(n_evals, n_episodes)``; a run's return at
 an evaluation is the mean over its episodes) and writes, into ``REPORT_DIR`` (default ``RUN_DIR/report``):
 
-- ``results.md`` / ``results.csv``: final return (last evaluation) mean ± std over seeds per (env, algorithm),
-  beside the paper's Table 2 value (SPEC Sec. 11; "n/a" where the paper has none), with the number of seeds
-  and the steps actually run;
-- ``curves/<env>.png`` (and ``curves/all.png``): mean and ±1 std band over seeds, every algorithm on one plot;
+- ``results.md`` / ``results.csv``: final return (last evaluation) per (env, algorithm): mean over seeds, its
+  95% bootstrap CI (rliable), the sample std (ddof=1), the normalised score (:mod:`benchmark.aggregate`), the
+  paper's Table 2 value (SPEC Sec. 11; "n/a" where the paper has none), seeds and steps; under each env,
+  the uniform-random policy and the best constant action (``benchmark/results/baselines/``, ``--baselines``);
+- ``aggregate.md`` and ``aggregate/`` (:mod:`benchmark.aggregate`, rliable): IQM, mean and optimality gap of the
+  normalised final scores with stratified-bootstrap CIs, probability of improvement of StaQ over each other
+  label, performance profiles, and the IQM sample-efficiency curves with CI bands;
+- ``curves/<env>.png`` (and ``curves/all.png``): mean over seeds with its 95% bootstrap CI band, every
+  algorithm on one plot, the random and best-constant baselines as horizontal lines;
 - ``stability/<env>.png``: paper Fig. 3 left / Fig. 7-8: return of the first three seeds minus the
   across-seed mean at each evaluation (``--stability normalised``: also divided by ``|mean|``), one panel per
   algorithm, StaQ first, sharing the y axis;
@@ -19,7 +24,7 @@ an evaluation is the mean over its episodes) and writes, into ``REPORT_DIR`` (de
 - ``code.md``: the commit of the code that made each job (recorded by the runner);
 - ``report.md``: all tables with links to the plots.
 
-Standard deviations are over seeds, population form (``numpy.std``, ``ddof=0``).
+Standard deviations are over seeds, sample form (``ddof=1``; "n/a" with one seed).
 
 The report appears complete or not at all: it is written into a temporary directory beside ``REPORT_DIR``,
 which then takes ``REPORT_DIR``'s place in one rename (the previous report stays until then; on Linux the
@@ -30,14 +35,11 @@ report: a directory holding anything else is refused.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
 import os
 import shutil
-import socket
 import sys
-import uuid
 import warnings
 import zipfile
 import zlib
@@ -50,8 +52,12 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
+from benchmark import aggregate, atomicdir
+from benchmark.aggregate import Baselines, baseline_table, mean_ci, normalisers, sample_std, score_matrices
+from benchmark.baselines import BASELINES_DIR, load_baselines
 from benchmark.grid import Job, env_slug, parse_algo_label
 from benchmark.launchers import DONE, JOB_JSON, find_evaluations, out_dir_problem
+from benchmark.paper import PAPER_TABLE2, paper_value
 from benchmark.presets import PAPER_ALGOS
 
 __all__ = [
@@ -69,45 +75,6 @@ __all__ = [
     "stability_deviation",
     "write_report",
 ]
-
-# Paper Table 2 (SPEC Sec. 11): final return, keyed by the paper's env names and algorithm columns.
-_TABLE2_COLUMNS = ("staq", "ppo", "trpo", "mdqn", "dqn")
-_TABLE2_ROWS: dict[str, tuple[float, float, float, float, float]] = {
-    "CartPole-v1": (500, 500, 500, 457, 463),
-    "Acrobot-v1": (-62, -63, -64, -63, -69),
-    "LunarLander-v2": (285, 227, 222, 88, 265),
-    "MountainCar-v0": (-200, -141, -118, -100, -113),
-    "Hopper-v4": (3196, 2411, 2672, 2600, 2279),
-    "Walker2d-v4": (3550, 2799, 3010, 1364, 1424),
-    "HalfCheetah-v4": (3061, 2001, 1731, 2098, 2294),
-    "Ant-v4": (2910, 2277, 2452, 1776, 1871),
-    "Humanoid-v4": (5273, 588, 700, 2580, 2887),
-    "MinAtar/Asterix-v1": (1, 2, 2, 17, 15),
-    "MinAtar/Breakout-v1": (37, 14, 9, 30, 32),
-    "MinAtar/Freeway-v1": (32, 36, 26, 59, 58),
-    "MinAtar/Seaquest-v1": (14, 3, 5, 51, 47),
-    "MinAtar/SpaceInvaders-v1": (204, 44, 54, 193, 132),
-}
-PAPER_TABLE2: dict[str, dict[str, float]] = {
-    env: dict(zip(_TABLE2_COLUMNS, row, strict=True)) for env, row in _TABLE2_ROWS.items()
-}
-"""``PAPER_TABLE2[paper env][algo]``: the paper's final returns (Table 2)."""
-
-_ENV_ALIASES = {"LunarLander-v3": "LunarLander-v2"}  # Gymnasium renamed v2 -> v3; same task
-
-
-def paper_env_name(env_id: str) -> str:
-    """The paper's name of ``env_id``: ``LunarLander-v3`` -> ``LunarLander-v2``, ``DiscreteHopper-v4`` -> ``Hopper-v4``."""
-    if env_id in _ENV_ALIASES:
-        return _ENV_ALIASES[env_id]
-    if env_id.startswith("Discrete") and env_id.endswith("-v4"):
-        return env_id[len("Discrete") :]
-    return env_id
-
-
-def paper_value(env_id: str, label: str) -> float | None:
-    """Paper Table 2 value for (env, algorithm label), or ``None`` (other envs, ablation or unknown labels)."""
-    return PAPER_TABLE2.get(paper_env_name(env_id), {}).get(label)
 
 
 @dataclass
@@ -301,15 +268,25 @@ def _steps_label(values: Sequence[int]) -> str:
     return f"{lo}" if lo == hi else f"{lo}-{hi}"
 
 
-def final_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
-    """One row per (env, algorithm): final return mean and std over seeds, the paper's value, seeds, steps.
+FINAL_COLUMNS = ["env", "algo", "n_seeds", "steps", "budget", "final_mean", "final_ci_low", "final_ci_high",
+                 "final_sd", "normalised", "paper", "seeds"]  # fmt: skip
 
-    Columns: ``env, algo, n_seeds, steps`` (last evaluated timestep, a range if seeds differ), ``budget``
-    (requested ``-n``), ``final_mean, final_std, paper``, ``seeds`` (the seed list).
-    """
+
+def final_table(
+    groups: dict[tuple[str, str], list[RunRecord]],
+    scale: dict[str, tuple[float, float]] | None = None,
+    reps: int = aggregate.BOOTSTRAP_REPS,
+) -> pd.DataFrame:
+    """One row per (env, algorithm) of :data:`FINAL_COLUMNS`: ``steps`` is the last evaluated timestep (a range
+    if seeds differ), ``budget`` the requested ``-n``, ``final_*`` the last evaluation's mean over seeds, its 95%
+    bootstrap CI and sample std, ``normalised`` the mean normalised by ``scale`` (:func:`normalisers`; NaN
+    without one), ``seeds`` the seed list."""
+    scale = scale or {}
     rows = []
     for (env, label), runs in groups.items():
         finals = np.array([r.final for r in runs])
+        mean, low, high = mean_ci(finals, reps)
+        zero, one = scale.get(env, (math.nan, math.nan))
         rows.append(
             {
                 "env": env,
@@ -317,14 +294,16 @@ def final_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
                 "n_seeds": len(runs),
                 "steps": _steps_label([int(r.timesteps[-1]) for r in runs]),
                 "budget": runs[0].job.steps,
-                "final_mean": float(finals.mean()),
-                "final_std": float(finals.std()),
+                "final_mean": mean,
+                "final_ci_low": low,
+                "final_ci_high": high,
+                "final_sd": sample_std(finals),
+                "normalised": (mean - zero) / (one - zero),
                 "paper": paper_value(env, label),
                 "seeds": " ".join(str(r.job.seed) for r in runs),
             }
         )
-    return pd.DataFrame(rows, columns=["env", "algo", "n_seeds", "steps", "budget", "final_mean", "final_std",
-                                       "paper", "seeds"])  # fmt: skip
+    return pd.DataFrame(rows, columns=FINAL_COLUMNS)
 
 
 OSCILLATION_RUN_COLUMNS = ["env", "algo", "seed", "n_evals", "oscillation", "oscillation_late", "worst_late"]
@@ -358,7 +337,7 @@ def oscillation_runs(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataF
 
 
 def oscillation_table(per_run: pd.DataFrame) -> pd.DataFrame:
-    """Per (env, algorithm): mean and std over seeds of each per-run column of :func:`oscillation_runs`
+    """Per (env, algorithm): mean and sample std over seeds of each per-run column of :func:`oscillation_runs`
     (``oscillation_mean``, ``oscillation_std``, ``oscillation_late_mean``, ...)."""
     measures = OSCILLATION_RUN_COLUMNS[4:]
     columns = ["env", "algo", "n_seeds"] + [f"{m}_{s}" for m in measures for s in ("mean", "std")]
@@ -368,14 +347,14 @@ def oscillation_table(per_run: pd.DataFrame) -> pd.DataFrame:
     table = grouped.size().rename("n_seeds").to_frame()
     for m in measures:
         table[f"{m}_mean"] = grouped[m].mean()
-        table[f"{m}_std"] = grouped[m].agg(lambda s: float(np.std(s.to_numpy())))
+        table[f"{m}_std"] = grouped[m].std()  # ddof=1, NaN for one seed
     return table.reset_index()[columns]
 
 
 def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFrame:
     """Memory-ablation rows (labels ``staq-M<m>``): ``env, algo, M, n_seeds, final_mean, final_std,
     late_mean, late_std`` (each run's mean return over the second half of its budget, :func:`second_half`,
-    then mean and std over seeds: less noisy than one final evaluation), ``oscillation_mean``, sorted by
+    then mean and sample std over seeds: less noisy than one final evaluation), ``oscillation_mean``, sorted by
     env then M."""
     rows = []
     for (env, label), runs in groups.items():
@@ -391,9 +370,9 @@ def ablation_table(groups: dict[tuple[str, str], list[RunRecord]]) -> pd.DataFra
                 "M": m,
                 "n_seeds": len(runs),
                 "final_mean": float(finals.mean()),
-                "final_std": float(finals.std()),
+                "final_std": sample_std(finals),
                 "late_mean": float(late.mean()),
-                "late_std": float(late.std()),
+                "late_std": sample_std(late),
                 "oscillation_mean": float(np.nanmean([oscillation(r.returns) for r in runs]))
                 if any(len(r.returns) > 1 for r in runs)
                 else math.nan,
@@ -421,34 +400,32 @@ def _markdown(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def results_markdown(table: pd.DataFrame) -> str:
-    """The final-return table as markdown: a long table, then an env x algorithm summary."""
-    long = _markdown(
-        ["env", "algorithm", "final return (mean ± std)", "paper (Table 2)", "seeds", "steps"],
-        [
-            [r.env, r.algo, f"{_fmt(r.final_mean)} ± {_fmt(r.final_std)}", _fmt_paper(r.paper), str(r.n_seeds),
-             str(r.steps)]
-            for r in table.itertuples()
-        ],
-    )  # fmt: skip
-    algos = sorted(table["algo"].unique(), key=_label_order) if not table.empty else []
-    summary_rows = []
+RESULTS_HEADER = ["env", "algorithm", "final return, mean", "95% CI", "sample std", "normalised", "paper (Table 2)",
+                  "seeds", "steps"]  # fmt: skip
+
+
+def results_markdown(table: pd.DataFrame, baselines: pd.DataFrame | None = None) -> str:
+    """The final-return table as markdown, each env's algorithms followed by its baseline policies."""
+    rows = []
     for env in table["env"].unique() if not table.empty else []:
-        cells = [env]
-        for algo in algos:
-            hit = table[(table.env == env) & (table.algo == algo)]
-            if hit.empty:
-                cells.append("")
-                continue
-            r = hit.iloc[0]
+        for r in table[table.env == env].itertuples():
             digits = 0 if abs(r.final_mean) >= 100 else 1  # MinAtar's returns are small numbers
-            cells.append(f"{_fmt(r.final_mean, digits)} ± {_fmt(r.final_std, digits)} (paper {_fmt_paper(r.paper)})")
-        summary_rows.append(cells)
-    summary = _markdown(["env", *algos], summary_rows)
+            rows.append([r.env, r.algo, _fmt(r.final_mean, digits),
+                         f"[{_fmt(r.final_ci_low, digits)}, {_fmt(r.final_ci_high, digits)}]",
+                         _fmt(r.final_sd, digits), _fmt(r.normalised, 2), _fmt_paper(r.paper), r.seeds,
+                         str(r.steps)])  # fmt: skip
+        for b in baselines[baselines.env == env].itertuples() if baselines is not None else []:
+            rows.append([b.env, b.policy, _fmt(b.mean, 2), f"[{_fmt(b.ci_low, 2)}, {_fmt(b.ci_high, 2)}]",
+                         _fmt(b.sd, 2), "0" if b.policy == "uniform random" else "", "",
+                         f"{b.n_seeds} evaluation seeds", f"{b.episodes} episodes each"])  # fmt: skip
     return (
-        "# Final return\n\nLast evaluation of the deterministic policy, mean ± std over seeds (std: ddof=0); "
-        "paper: Table 2 of the StaQ paper (LunarLander-v3 shown against the paper's v2, Discrete*-v4 against "
-        "*-v4).\n\n" + long + "\n## Summary\n\n" + summary
+        "# Final return\n\nLast evaluation of the deterministic policy (the mean over its episodes): mean over "
+        "seeds, its 95% CI (percentile bootstrap over seeds, rliable; with 2-3 seeds it spans little more than "
+        "the seeds themselves) and the sample std (ddof=1). Normalised: (mean - uniform random) / (paper best - "
+        "uniform random), see `aggregate.md`. Paper: Table 2 of the StaQ paper, 5M steps (LunarLander-v3 shown "
+        "against the paper's v2, Discrete*-v4 against *-v4). Under each env, the uniform-random policy and the "
+        "best constant action (deterministic), evaluated as the agents are (`benchmark/results/baselines/`).\n\n"
+        + _markdown(RESULTS_HEADER, rows)
     )
 
 
@@ -466,7 +443,7 @@ def oscillation_markdown(table: pd.DataFrame) -> str:
     ]  # fmt: skip
     return (
         "# Within-run oscillation\n\nMean absolute change of the return between consecutive evaluations of a "
-        "run, mean ± std over seeds (lower: more stable), over the whole run and over its second half (the "
+        "run, mean ± sample std over seeds (lower: more stable), over the whole run and over its second half (the "
         "evaluations after half the budget, where most runs have learned), and the lowest return of that "
         "second half (a collapse shows there).\n\n" + _markdown(OSCILLATION_HEADER, rows)
     )
@@ -479,13 +456,31 @@ def _colors(labels: Sequence[str]) -> dict[str, object]:
     return {label: cycle(i % 10) for i, label in enumerate(labels)}
 
 
-def plot_curves(ax: object, env_groups: dict[str, list[RunRecord]], colors: dict[str, object]) -> None:
-    """Mean ±1 std over seeds of every algorithm of one env on ``ax``."""
-    for label, runs in env_groups.items():
-        timesteps, returns = stack_curves(runs)
-        mean, std = returns.mean(axis=0), returns.std(axis=0)
-        ax.plot(timesteps, mean, label=f"{label} ({len(runs)})", color=colors[label])  # type: ignore[attr-defined]
-        ax.fill_between(timesteps, mean - std, mean + std, color=colors[label], alpha=0.2)  # type: ignore[attr-defined]
+def curve_bands(
+    by_env: dict[str, dict[str, list[RunRecord]]], reps: int = aggregate.BOOTSTRAP_REPS
+) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per (env, label): ``(timesteps, mean over seeds, 95% bootstrap CI (2, n_evals), n_seeds)``."""
+    bands = {}
+    for env, env_groups in by_env.items():
+        for label, runs in env_groups.items():
+            timesteps, returns = stack_curves(runs)
+            mean, ci = aggregate.interval({label: returns[:, None, :]}, aggregate.mean_per_evaluation, reps)
+            bands[(env, label)] = (timesteps, mean[label], ci[label], len(runs))
+    return bands
+
+
+def plot_curves(ax: object, env: str, labels: Iterable[str], bands: dict, colors: dict, baseline: dict | None) -> None:
+    """The ``bands`` (:func:`curve_bands`) of ``labels`` on ``env``, and the ``baseline`` policies (one env of
+    :func:`benchmark.baselines.load_baselines`) as horizontal lines, on ``ax``."""
+    for label in labels:
+        timesteps, mean, ci, n_seeds = bands[(env, label)]
+        ax.plot(timesteps, mean, label=f"{label} ({n_seeds})", color=colors[label])  # type: ignore[attr-defined]
+        ax.fill_between(timesteps, ci[0], ci[1], color=colors[label], alpha=0.2)  # type: ignore[attr-defined]
+    if baseline is not None:
+        best = baseline["best_constant"]
+        for policy, name, style in (("random", "uniform random", "--"), (best, f"constant {best[9:]} (best)", ":")):
+            level = float(np.mean(baseline["policies"][policy]["per_seed"]))
+            ax.axhline(level, color="black", lw=1.0, ls=style, label=name)  # type: ignore[attr-defined]
 
 
 def _save(fig: object, path: Path) -> None:
@@ -496,7 +491,9 @@ def _save(fig: object, path: Path) -> None:
     plt.close(fig)  # type: ignore[arg-type]
 
 
-def write_curves(by_env: dict[str, dict[str, list[RunRecord]]], out: Path) -> list[Path]:
+def write_curves(
+    by_env: dict[str, dict[str, list[RunRecord]]], out: Path, baselines: Baselines, bands: dict
+) -> list[Path]:
     """``curves/<env>.png`` per env and ``curves/all.png``; returns the paths written."""
     import matplotlib.pyplot as plt
 
@@ -505,8 +502,8 @@ def write_curves(by_env: dict[str, dict[str, list[RunRecord]]], out: Path) -> li
     paths = []
     for env, env_groups in by_env.items():
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
-        plot_curves(ax, env_groups, colors)
-        ax.set(title=env, xlabel="environment steps", ylabel="return (mean ± std over seeds)")
+        plot_curves(ax, env, env_groups, bands, colors, baselines.get(env))
+        ax.set(title=env, xlabel="environment steps", ylabel="return (mean over seeds, 95% CI)")
         ax.legend(fontsize="small", title="algorithm (seeds)", title_fontsize="small")
         ax.grid(alpha=0.3)
         path = out / "curves" / f"{env_slug(env)}.png"
@@ -517,12 +514,14 @@ def write_curves(by_env: dict[str, dict[str, list[RunRecord]]], out: Path) -> li
         nrows = math.ceil(len(by_env) / ncols)
         fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.2 * nrows), squeeze=False)
         for ax, (env, env_groups) in zip(axes.flat, by_env.items(), strict=False):
-            plot_curves(ax, env_groups, colors)
+            plot_curves(ax, env, env_groups, bands, colors, baselines.get(env))
             ax.set_title(env, fontsize="medium")
             ax.grid(alpha=0.3)
         for ax in list(axes.flat)[len(by_env) :]:
             ax.set_visible(False)
         handles = [plt.Line2D([], [], color=colors[label], label=label) for label in labels]
+        handles += [plt.Line2D([], [], color="black", ls="--", label="uniform random"),
+                    plt.Line2D([], [], color="black", ls=":", label="best constant action")]  # fmt: skip
         fig.legend(handles=handles, loc="lower center", ncol=min(len(labels), 8), bbox_to_anchor=(0.5, -0.02))
         fig.tight_layout(rect=(0, 0.05, 1, 1))
         path = out / "curves" / "all.png"
@@ -567,7 +566,13 @@ def write_stability(
     return paths
 
 
-def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.DataFrame, out: Path) -> list[Path]:
+def write_ablation(
+    groups: dict[tuple[str, str], list[RunRecord]],
+    table: pd.DataFrame,
+    out: Path,
+    baselines: Baselines,
+    bands: dict,
+) -> list[Path]:
     """``ablation_memory/<env>.png``: final return and second-half mean return vs M (left), learning curves
     per M (right; paper Fig. 3 right)."""
     import matplotlib.pyplot as plt
@@ -584,12 +589,12 @@ def write_ablation(groups: dict[tuple[str, str], list[RunRecord]], table: pd.Dat
             left.set_xscale("log")
         left.set_xticks(rows["M"].tolist(), [str(m) for m in rows["M"]])
         left.set(title=f"{env}: return vs memory size", xlabel="M (Q-functions in the stack)",
-                 ylabel="return (mean ± std over seeds)")  # fmt: skip
+                 ylabel="return (mean ± sample std over seeds)")  # fmt: skip
         left.legend(fontsize="small")
         left.grid(alpha=0.3)
         labels = rows["algo"].tolist()
         colors = _colors(labels)
-        plot_curves(right, {label: groups[(env, label)] for label in labels}, colors)
+        plot_curves(right, str(env), labels, bands, colors, baselines.get(str(env)))
         right.set(title=f"{env}: learning curves per M", xlabel="environment steps", ylabel="return")
         right.legend(fontsize="small")
         right.grid(alpha=0.3)
@@ -611,6 +616,9 @@ REPORT_ENTRIES = frozenset(
         "oscillation.csv",
         "oscillation_runs.csv",
         "ablation_memory.csv",
+        "aggregate.md",
+        "aggregate.csv",
+        "aggregate",
         "curves",
         "stability",
         "ablation_memory",
@@ -647,65 +655,6 @@ def check_report_dir(out: Path) -> None:
             )
         if not os.access(out, os.W_OK | os.X_OK):
             raise ReportDirError(out, "it is not writable")
-
-
-_RENAME_EXCHANGE = 2  # <linux/fs.h>
-_AT_FDCWD = -100
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); ``False`` where unsupported."""
-    try:
-        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
-    except (OSError, AttributeError):
-        return False
-    return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
-
-
-def _staging_prefix(out: Path) -> str:
-    return f".{out.name}.staging-{socket.gethostname()}-"
-
-
-def _remove_stale_staging(out: Path) -> None:
-    """Remove staging directories beside ``out`` left by report processes of this host that died.
-
-    A previous report that such a process had moved aside but not replaced (see :func:`_install`) goes back
-    to ``out``.
-    """
-    prefix = _staging_prefix(out)
-    for path in sorted(out.parent.glob(f"{prefix}*")):
-        try:
-            pid = int(path.name[len(prefix) :].split("-", 1)[0])
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            if path.name.endswith("-previous") and not out.exists():
-                os.rename(path, out)
-            else:
-                shutil.rmtree(path, ignore_errors=True)
-        except (ValueError, PermissionError):
-            continue
-
-
-def _install(staging: Path, out: Path) -> None:
-    """Put the complete ``staging`` directory at ``out``, replacing an earlier report only now."""
-    if not out.exists():
-        try:
-            os.rename(staging, out)
-            return
-        except OSError:  # another report got there first: replace it as below
-            if not out.is_dir():
-                raise
-    if _exchange(staging, out):  # out is the new report now, staging the previous one
-        shutil.rmtree(staging)
-    else:  # two renames: between them only ``previous`` exists (put back by the next report if killed there)
-        previous = staging.with_name(staging.name + "-previous")
-        os.rename(out, previous)
-        try:
-            os.rename(staging, out)
-        except BaseException:
-            os.rename(previous, out)
-            raise
-        shutil.rmtree(previous)
 
 
 def describe_source(marker: Path) -> str:
@@ -746,8 +695,13 @@ def write_report(
     out: Path | None = None,
     stability_mode: StabilityMode = "centred",
     include_incomplete: bool = False,
+    baselines_dir: Path | None = None,
+    reps: int = aggregate.BOOTSTRAP_REPS,
 ) -> dict[str, Path | list[Path]]:
     """Read ``run_dir`` and write every table and plot into ``out`` (default ``run_dir/report``), complete or not at all.
+
+    ``baselines_dir``: the random and constant-action evaluations (:mod:`benchmark.baselines`; default
+    :data:`BASELINES_DIR`, the committed ones); ``reps``: bootstrap replications of every confidence interval.
 
     The report is written into a staging directory beside ``out`` that then replaces ``out`` (see the module
     docstring): an interrupted or failing call leaves the previous report as it was.
@@ -766,15 +720,14 @@ def write_report(
         raise ValueError(f"{run_dir}: no job with evaluations found" + "".join(f"\n  {n}" for n in notes))
     check_report_dir(out)
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _remove_stale_staging(out)
-        staging = out.parent / f"{_staging_prefix(out)}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        staging.mkdir()  # not mkdtemp: the report gets the usual permissions, not 0700
+        staging = atomicdir.new_staging(out)
     except OSError as exc:
         raise ReportDirError(out, exc.strerror or str(exc)) from exc
     try:
-        written = _write_report_into(staging, run_dir, records, notes, stability_mode)
-        _install(staging, out)
+        written = _write_report_into(
+            staging, run_dir, records, notes, stability_mode, load_baselines(baselines_dir or BASELINES_DIR), reps
+        )
+        atomicdir.install(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -789,7 +742,13 @@ def write_report(
 
 
 def _write_report_into(
-    out: Path, run_dir: Path, records: list[RunRecord], notes: list[str], stability_mode: StabilityMode
+    out: Path,
+    run_dir: Path,
+    records: list[RunRecord],
+    notes: list[str],
+    stability_mode: StabilityMode,
+    baselines: Baselines,
+    reps: int,
 ) -> dict[str, Path | list[Path]]:
     """Every table and plot of ``records`` into the existing directory ``out``; ``notes`` gets the grouping notes."""
     import matplotlib
@@ -798,10 +757,17 @@ def _write_report_into(
     groups, group_notes = group_runs(records)
     notes += group_notes
     written: dict[str, Path | list[Path]] = {}
+    envs = list(dict.fromkeys(env for env, _ in groups))
+    scale = normalisers(envs, baselines)
+    notes += [f"{env}: no baseline or no paper value, so no normalised score" for env in envs if env not in scale]
+    for (env, label), runs in groups.items():
+        if env in baselines and baselines[env]["episodes"] != runs[0].job.eval_episodes:
+            notes.append(f"{env} {label}: evaluated over {runs[0].job.eval_episodes} episodes, the baselines over "
+                         f"{baselines[env]['episodes']}")  # fmt: skip
 
-    table = final_table(groups)
+    table = final_table(groups, scale, reps)
     table.to_csv(out / "results.csv", index=False)
-    (out / "results.md").write_text(results_markdown(table))
+    (out / "results.md").write_text(results_markdown(table, baseline_table(envs, baselines, reps)))
     written["results_csv"], written["results_md"] = out / "results.csv", out / "results.md"
 
     per_run = oscillation_runs(groups)
@@ -815,16 +781,26 @@ def _write_report_into(
     by_env: dict[str, dict[str, list[RunRecord]]] = defaultdict(dict)
     for (env, label), runs in groups.items():
         by_env[env][label] = runs
+    curves, agg_envs, timesteps, agg_notes = score_matrices(groups, scale)
+    notes += agg_notes
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # tight_layout / log-scale chatter
-        written["curves"] = write_curves(by_env, out)
+        bands = curve_bands(by_env, reps)
+        written["curves"] = write_curves(by_env, out, baselines, bands)
         written["stability"] = write_stability(by_env, out, stability_mode)
         ablation = ablation_table(groups)
         written["ablation"] = []
         if not ablation.empty:
             ablation.to_csv(out / "ablation_memory.csv", index=False)
             written["ablation_csv"] = out / "ablation_memory.csv"
-            written["ablation"] = write_ablation(groups, ablation, out)
+            written["ablation"] = write_ablation(groups, ablation, out, baselines, bands)
+        written["aggregate"] = []
+        if curves:
+            reference = "staq" if "staq" in curves else None
+            agg_scale = {env: scale[env] for env in agg_envs}
+            written["aggregate_md"], written["aggregate"] = aggregate.write_aggregate(
+                curves, timesteps, agg_scale, reference, _colors(list(curves)), out, reps
+            )
 
     (out / "code.md").write_text(source_markdown(records))
     written["code_md"] = out / "code.md"
@@ -834,10 +810,13 @@ def _write_report_into(
     index += [f"![{p.stem}]({p.relative_to(out).as_posix()})\n" for p in written["curves"]]  # type: ignore[union-attr]
     index += ["\n## Stability (paper Fig. 3 left, Fig. 7-8)\n"]
     index += [f"![{p.stem}]({p.relative_to(out).as_posix()})\n" for p in written["stability"]]  # type: ignore[union-attr]
+    if curves:
+        index += ["\n" + (out / "aggregate.md").read_text().replace("# Aggregate", "## Aggregate"), "\n"]
+        index += [f"![{p.stem}]({p.relative_to(out).as_posix()})\n" for p in written["aggregate"]]  # type: ignore[union-attr]
     index += ["\n" + (out / "oscillation.md").read_text().replace("# Within", "## Within")]
     if not ablation.empty:
         ablation_md = _markdown(
-            ["env", "M", "final return (mean ± std)", "mean return, second half", "oscillation", "seeds"],
+            ["env", "M", "final return (mean ± sample std)", "mean return, second half", "oscillation", "seeds"],
             [[r.env, str(r.M), f"{_fmt(r.final_mean)} ± {_fmt(r.final_std)}",
               f"{_fmt(r.late_mean)} ± {_fmt(r.late_std)}", _fmt(r.oscillation_mean),
               str(r.n_seeds)] for r in ablation.itertuples()],
@@ -855,8 +834,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m benchmark.report``; returns the exit status."""
     parser = argparse.ArgumentParser(
         prog="python -m benchmark.report",
-        description="Tables and plots (final returns vs the paper's Table 2, learning curves, stability, "
-        "oscillation, memory ablation) of a benchmark.run output directory.",
+        description="Tables and plots (final returns vs the paper's Table 2 and the random and constant-action "
+        "baselines, rliable's aggregate metrics, learning curves, stability, oscillation, memory ablation) of a "
+        "benchmark.run output directory.",
     )
     parser.add_argument("run_dir", type=Path, help="the --out directory of benchmark.run")
     parser.add_argument("--out", type=Path, default=None, help="report directory (default: RUN_DIR/report)")
@@ -869,9 +849,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--include-incomplete", action="store_true", help="also read jobs without DONE.json (partial curves)"
     )
+    parser.add_argument("--baselines", type=Path, default=None,
+                        help="the random and constant-action evaluations (default: benchmark/results/baselines)")  # fmt: skip
+    parser.add_argument("--bootstrap-reps", type=int, default=aggregate.BOOTSTRAP_REPS,
+                        help="bootstrap replications per confidence interval")  # fmt: skip
     args = parser.parse_args(argv)
     try:
-        written = write_report(args.run_dir, args.out, args.stability, args.include_incomplete)
+        written = write_report(args.run_dir, args.out, args.stability, args.include_incomplete, args.baselines,
+                               args.bootstrap_reps)  # fmt: skip
     except ReportDirError as exc:
         print(f"benchmark.report: error: --out={exc.path} is invalid: {exc.reason}", file=sys.stderr)
         return 2

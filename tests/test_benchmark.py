@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmark import report
+from benchmark import atomicdir, report
 from benchmark import run as bench_run
 from benchmark.grid import Job, build_command, conf_name, expand_grid, job_conf_file, parse_algo_label
 from benchmark.launchers import (
@@ -586,7 +586,7 @@ def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_
 def test_without_an_atomic_swap_the_report_still_replaces_the_previous_one_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(report, "_exchange", lambda a, b: False)  # no renameat2: two renames
+    monkeypatch.setattr(atomicdir, "_exchange", lambda a, b: False)  # no renameat2: two renames
     run_dir = tmp_path / "run"
     _write_run(run_dir, "staq-M1", "CartPole-v1", 0, [100, 200], [1, 2])
     first = report.write_report(run_dir)
@@ -650,19 +650,34 @@ def _write_run(out: Path, label: str, env: str, seed: int, timesteps: list[int],
     (directory / DONE).write_text(json.dumps({"job": job.identity(), "returncode": 0, "evaluations": evaluations}))
 
 
+def _write_baseline(directory: Path, env: str, random: list[float], constants: list[list[float]]) -> None:
+    """A hand-made benchmark.baselines file: per-seed evaluations of the random policy and of each action."""
+    policies = {"random": {"per_seed": random}} | {f"constant-{a}": {"per_seed": c} for a, c in enumerate(constants)}
+    best = max((name for name in policies if name != "random"), key=lambda n: np.mean(policies[n]["per_seed"]))
+    directory.mkdir(parents=True, exist_ok=True)
+    data = {"env": env, "episodes": 2, "seeds": list(range(len(random))), "policies": policies, "best_constant": best}
+    (directory / f"{env.replace('/', '-')}.json").write_text(json.dumps(data))
+
+
 @pytest.fixture
-def hand_made_run(tmp_path: Path) -> Path:
+def hand_made_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     out = tmp_path / "hand"
     t = [100, 200, 300]
-    # CartPole-v1 staq: finals 30, 60, 30 -> mean 40, std sqrt((100 + 400 + 100) / 3) = sqrt(200)
-    #   oscillation per seed: (10 + 10) / 2 = 10, (20 + 20) / 2 = 20, 0 -> mean 10, std sqrt(200 / 3)
+    # baselines: CartPole-v1 random 20 (seeds 10, 30: sample std 14.1), constant actions 9 and 11 -> best is 1;
+    # LunarLander-v3 random -180; none for DiscreteHopper-v4
+    _write_baseline(tmp_path / "baselines", "CartPole-v1", [10.0, 30.0], [[9.0, 9.0], [10.0, 12.0]])
+    _write_baseline(tmp_path / "baselines", "LunarLander-v3", [-170.0, -190.0], [[-500.0, -500.0]])
+    monkeypatch.setattr(report, "BASELINES_DIR", tmp_path / "baselines")
+    # CartPole-v1 staq: finals 30, 60, 30 -> mean 40, sample std sqrt((100 + 400 + 100) / 2) = sqrt(300),
+    #   normalised (40 - 20) / (500 - 20); 95% bootstrap CI [30, 60] (P(all three 30) = 0.30, P(all 60) = 0.04)
+    #   oscillation per seed: (10 + 10) / 2 = 10, (20 + 20) / 2 = 20, 0 -> mean 10, sample std 10
     _write_run(out, "staq", "CartPole-v1", 0, t, [10, 20, 30])
     _write_run(out, "staq", "CartPole-v1", 1, t, [20, 40, 60])
     _write_run(out, "staq", "CartPole-v1", 2, t, [30, 30, 30])
-    # CartPole-v1 dqn: finals 100, 0 -> mean 50, std 50; oscillation (100 + 0) / 2 = 50 and 0 -> mean 25
+    # CartPole-v1 dqn: finals 100, 0 -> mean 50, sample std 50 sqrt(2); oscillation 50 and 0 -> mean 25
     _write_run(out, "dqn", "CartPole-v1", 0, t, [0, 100, 100])
     _write_run(out, "dqn", "CartPole-v1", 1, t, [0, 0, 0])
-    # LunarLander-v3 ppo (paper's v2 value 227), one seed: final -10, std 0, oscillation (15 + 15) / 2 = 15
+    # LunarLander-v3 ppo (paper's v2 value 227, best 285), one seed: final -10, no std, oscillation 15
     _write_run(out, "ppo", "LunarLander-v3", 4, t, [-10, -25, -10])
     # Memory ablation on DiscreteHopper-v4 (Hopper-v4 in the paper; n/a for ablation labels)
     _write_run(out, "staq-M1", "DiscreteHopper-v4", 0, t, [1, 2, 3])
@@ -676,27 +691,37 @@ def hand_made_run(tmp_path: Path) -> Path:
     return out
 
 
-def test_report_on_a_hand_made_run_dir_computes_means_stds_and_paper_values(hand_made_run: Path) -> None:
+def test_report_on_a_hand_made_run_dir_computes_means_cis_sample_stds_and_paper_values(hand_made_run: Path) -> None:
     written = report.write_report(hand_made_run)
-    table = {(r.env, r.algo): r for r in report.final_table(report.group_runs(report.load_run(hand_made_run)[0])[0])
-             .itertuples()}  # fmt: skip
+    csv = report.pd.read_csv(written["results_csv"])
+    table = {(r.env, r.algo): r for r in csv.itertuples()}
     staq = table[("CartPole-v1", "staq")]
-    assert staq.n_seeds == 3 and staq.steps == "300" and staq.seeds == "0 1 2"
-    assert staq.final_mean == pytest.approx(40.0) and staq.final_std == pytest.approx(math.sqrt(200.0))
-    assert staq.paper == 500
+    assert staq.n_seeds == 3 and str(staq.steps) == "300" and staq.seeds == "0 1 2"
+    assert staq.final_mean == pytest.approx(40.0) and staq.final_sd == pytest.approx(math.sqrt(300.0))
+    assert (staq.final_ci_low, staq.final_ci_high) == (30.0, 60.0)
+    assert staq.normalised == pytest.approx(20.0 / 480.0) and staq.paper == 500
     dqn = table[("CartPole-v1", "dqn")]
-    assert (dqn.final_mean, dqn.final_std, dqn.paper) == (pytest.approx(50.0), pytest.approx(50.0), 463)
+    assert (dqn.final_mean, dqn.final_sd, dqn.paper) == (pytest.approx(50.0), pytest.approx(50.0 * math.sqrt(2)), 463)
     ppo = table[("LunarLander-v3", "ppo")]
-    assert (ppo.final_mean, ppo.final_std, ppo.paper, ppo.n_seeds) == (pytest.approx(-10.0), 0.0, 227, 1)
-    assert table[("DiscreteHopper-v4", "dqn")].paper == 2279
+    assert (ppo.final_mean, ppo.paper, ppo.n_seeds) == (pytest.approx(-10.0), 227, 1) and math.isnan(ppo.final_sd)
+    assert ppo.normalised == pytest.approx(170.0 / 465.0)
+    hopper = table[("DiscreteHopper-v4", "dqn")]
+    assert hopper.paper == 2279 and math.isnan(hopper.normalised)  # no baseline for Hopper: not normalised
     assert math.isnan(table[("DiscreteHopper-v4", "staq-M1")].paper)
     assert len(table) == 6
 
-    csv = report.pd.read_csv(written["results_csv"])
-    assert len(csv) == 6 and set(csv.columns) >= {"env", "algo", "n_seeds", "steps", "final_mean", "final_std", "paper"}
     markdown = Path(written["results_md"]).read_text()
-    assert "| CartPole-v1 | staq | 40.0 ± 14.1 | 500 | 3 | 300 |" in markdown
-    assert "| DiscreteHopper-v4 | staq-M50 | 9.0 ± 0.0 | n/a | 1 | 300 |" in markdown
+    assert "| CartPole-v1 | staq | 40.0 | [30.0, 60.0] | 17.3 | 0.04 | 500 | 0 1 2 | 300 |" in markdown
+    assert "| DiscreteHopper-v4 | staq-M50 | 9.0 | [9.0, 9.0] | n/a | n/a | n/a | 0 | 300 |" in markdown
+    # each env's baselines follow its algorithms: random 20 (sample std 14.14), the best constant action 1 (11)
+    lines = markdown.splitlines()
+    cartpole = [line for line in lines if line.startswith("| CartPole-v1 |")]
+    assert cartpole[-2].startswith("| CartPole-v1 | uniform random | 20.00 | [10.00, 30.00] | 14.14 | 0 |")
+    assert cartpole[-1].startswith("| CartPole-v1 | constant action 1 (best) | 11.00 |")
+    assert "| LunarLander-v3 | uniform random | -180.00 |" in markdown
+    assert not [line for line in lines if line.startswith("| DiscreteHopper-v4 | uniform")]
+    notes = Path(written["report_md"]).read_text().split("## Notes")[1]
+    assert "DiscreteHopper-v4: no baseline or no paper value" in notes
 
 
 def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand_made_run: Path) -> None:
@@ -706,7 +731,7 @@ def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand
     assert staq.oscillation.tolist() == pytest.approx([10.0, 20.0, 0.0])
     summary = report.pd.read_csv(written["oscillation_csv"]).set_index(["env", "algo"])
     assert summary.loc[("CartPole-v1", "staq"), "oscillation_mean"] == pytest.approx(10.0)
-    assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(10.0)  # sample std
     assert summary.loc[("CartPole-v1", "dqn"), "oscillation_mean"] == pytest.approx(25.0)
     assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_mean"] == pytest.approx(15.0)
     assert math.isnan(report.oscillation(np.array([3.0])))
@@ -716,11 +741,12 @@ def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand
     dqn = per_run[(per_run.env == "CartPole-v1") & (per_run.algo == "dqn")].sort_values("seed")
     assert dqn.oscillation_late.tolist() == [0.0, 0.0] and dqn.worst_late.tolist() == [100.0, 0.0]
     assert summary.loc[("CartPole-v1", "dqn"), "worst_late_mean"] == pytest.approx(50.0)
-    assert summary.loc[("CartPole-v1", "staq"), "oscillation_late_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_late_std"] == pytest.approx(10.0)
     assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_late_mean"] == pytest.approx(15.0)
     markdown = Path(written["oscillation_md"]).read_text()
-    assert "| CartPole-v1 | staq | 10.0 ± 8.2 | 10.0 ± 8.2 | 30.0 ± 8.2 | 3 |" in markdown
-    assert "| CartPole-v1 | dqn | 25.0 ± 25.0 | 0.0 ± 0.0 | 50.0 ± 50.0 | 2 |" in markdown
+    assert "| CartPole-v1 | staq | 10.0 ± 10.0 | 10.0 ± 10.0 | 30.0 ± 10.0 | 3 |" in markdown
+    assert "| CartPole-v1 | dqn | 25.0 ± 35.4 | 0.0 ± 0.0 | 50.0 ± 70.7 | 2 |" in markdown
+    assert "| LunarLander-v3 | ppo | 15.0 ± n/a |" in markdown  # one seed: no std
 
 
 def test_report_stability_deviation_is_centred_on_the_across_seed_mean() -> None:
@@ -742,10 +768,10 @@ def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run:
     ablation = report.pd.read_csv(written["ablation_csv"])
     assert ablation.M.tolist() == [1, 50]
     assert ablation.final_mean.tolist() == pytest.approx([4.0, 9.0])
-    assert ablation.final_std.tolist() == pytest.approx([1.0, 0.0])
+    assert ablation.final_std[0] == pytest.approx(math.sqrt(2.0)) and math.isnan(ablation.final_std[1])
     # second half of the 300-step budget (evaluations at 200 and 300): M1 runs 2.5 and 3.5, M50 7
     assert ablation.late_mean.tolist() == pytest.approx([3.0, 7.0])
-    assert ablation.late_std.tolist() == pytest.approx([0.5, 0.0])
+    assert ablation.late_std[0] == pytest.approx(math.sqrt(0.5)) and math.isnan(ablation.late_std[1])
     text = Path(written["report_md"]).read_text()
     assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
 
@@ -848,14 +874,15 @@ def test_ray_launcher_copies_results_back_without_a_shared_file_system(
     assert all((job_dir(out, j) / FAILED).is_file() for j in jobs if j.env == "Fail-v0")
 
 
-def test_results_summary_keeps_a_decimal_for_small_returns() -> None:
+def test_results_table_keeps_a_decimal_for_small_returns() -> None:
+    row = {"n_seeds": 2, "steps": "60000", "seeds": "0 1", "normalised": math.nan, "final_sd": 1.0}
     table = report.pd.DataFrame(
         [
-            {"env": "MinAtar/Breakout-v1", "algo": "staq", "final_mean": 4.62, "final_std": 0.21, "paper": 37.0,
-             "n_seeds": 2, "steps": "60000"},
-            {"env": "CartPole-v1", "algo": "staq", "final_mean": 337.04, "final_std": 194.7, "paper": 500.0,
-             "n_seeds": 3, "steps": "150000"},
+            {"env": "MinAtar/Breakout-v1", "algo": "staq", "final_mean": 4.62, "final_ci_low": 4.4,
+             "final_ci_high": 4.8, "paper": 37.0, **row},
+            {"env": "CartPole-v1", "algo": "staq", "final_mean": 337.04, "final_ci_low": 63.0,
+             "final_ci_high": 500.0, "paper": 500.0, **row},
         ]
     )  # fmt: skip
-    summary = report.results_markdown(table).split("## Summary")[1]
-    assert "4.6 ± 0.2 (paper 37)" in summary and "337 ± 195 (paper 500)" in summary
+    markdown = report.results_markdown(table)
+    assert "| staq | 4.6 | [4.4, 4.8] | 1.0 |" in markdown and "| staq | 337 | [63, 500] | 1 |" in markdown
