@@ -10,11 +10,12 @@ at a time. For every (env, algorithm) this writes into ``DIR``:
   between consecutive evaluations), and, from the training logs, the number of policy updates logged and
   the mean ``train/kl`` and ``train/policy_entropy`` over the last half of them (SB3 dumps its logs every
   few episodes: when two updates fall between two dumps, only the second is logged);
-- ``<env>_<algo>.png``: learning curves (mean and ±1 std over seeds) of every variant, and below them
+- ``<env>_<algo>.png``: learning curves (mean and ±1 sample std over seeds) of every variant, and below them
   the logged ``train/kl`` and ``train/policy_entropy`` of every seed against environment steps.
 
 Training logs are read from each job's ``train_log.csv`` (archives) or ``stdout.log`` (run directories);
-a job without either contributes to the returns only. Means and stds are over seeds (``numpy.std``).
+a job without either contributes to the returns only. Means and stds are over seeds; stds are sample stds
+(ddof=1), none with one seed.
 
 ``--up-to STEPS`` compares variants run with different budgets on their first ``STEPS`` environment
 steps (evaluations and policy updates after it are dropped). That is the same as running them all for
@@ -83,8 +84,11 @@ def _differing_overrides(variant: dict[str, str], reference: dict[str, str]) -> 
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample std (ddof=1; NaN with fewer than two values)."""
     array = np.asarray(values, dtype=np.float64)
-    return (float(array.mean()), float(array.std())) if len(array) else (math.nan, math.nan)
+    if not len(array):
+        return math.nan, math.nan
+    return float(array.mean()), float(array.std(ddof=1)) if len(array) > 1 else math.nan
 
 
 def truncate(variants: dict[str, dict[tuple[str, str], list[RunRecord]]], up_to: int) -> None:
@@ -130,10 +134,10 @@ def compare_table(
                 "changes": _differing_overrides(overrides, reference),
                 "n_seeds": len(runs),
                 "steps": int(runs[0].timesteps[-1]),
-                "final_mean": float(returns[:, -1].mean()),
-                "final_std": float(returns[:, -1].std()),
-                "auc_mean": float(returns.mean(axis=1).mean()),
-                "auc_std": float(returns.mean(axis=1).std()),
+                "final_mean": _mean_std(returns[:, -1])[0],
+                "final_std": _mean_std(returns[:, -1])[1],
+                "auc_mean": _mean_std(returns.mean(axis=1))[0],
+                "auc_std": _mean_std(returns.mean(axis=1))[1],
                 "oscillation_mean": _mean_std([oscillation(r.returns) for r in runs])[0],
                 "policy_updates": " ".join(str(len(u)) for u in updates),
             }
@@ -151,8 +155,13 @@ def _first_reaching(record: RunRecord, threshold: float) -> str:
     return str(int(record.timesteps[hits[0]])) if len(hits) else "never"
 
 
+def _pm(mean: float, std: float) -> str:
+    return f"{mean:.0f}" if math.isnan(std) else f"{mean:.0f} ± {std:.0f}"
+
+
 def _markdown(table: pd.DataFrame, threshold: float | None) -> str:
-    header = ["variant", "change vs reference", "seeds", "final return", "mean over evaluations", "oscillation"]
+    header = ["variant", "change vs reference", "seeds", "final return (mean ± sample std)",
+              "mean over evaluations (± sample std)", "oscillation"]  # fmt: skip
     header += ["policy updates logged", "KL/update (late)", "entropy (late)"]
     if threshold is not None:
         header.append(f"first evaluation >= {threshold:g}")
@@ -165,8 +174,8 @@ def _markdown(table: pd.DataFrame, threshold: float | None) -> str:
                 str(row["variant"]),
                 f"`{row['changes']}`",
                 str(row["n_seeds"]),
-                f"{row['final_mean']:.0f} ± {row['final_std']:.0f}",
-                f"{row['auc_mean']:.0f} ± {row['auc_std']:.0f}",
+                _pm(row["final_mean"], row["final_std"]),
+                _pm(row["auc_mean"], row["auc_std"]),
                 f"{row['oscillation_mean']:.0f}",
                 str(row["policy_updates"]),
                 f"{row['kl_late']:.3g}",
@@ -195,7 +204,7 @@ def _plot(
             continue
         color = colors(i % 10)
         timesteps, returns = stack_curves(runs)
-        mean, std = returns.mean(axis=0), returns.std(axis=0)
+        mean, std = returns.mean(axis=0), returns.std(axis=0, ddof=1) if len(runs) > 1 else 0.0 * returns[0]
         ax_ret.plot(timesteps, mean, color=color, label=f"{name} ({len(runs)})")
         ax_ret.fill_between(timesteps, mean - std, mean + std, color=color, alpha=0.15)
         for j, run in enumerate(runs):
@@ -207,7 +216,7 @@ def _plot(
             ax_kl.plot(steps, updates["train/kl"], style, color=color, lw=1)
             if "train/policy_entropy" in updates:
                 ax_ent.plot(steps, updates["train/policy_entropy"], style, color=color, lw=1)
-    ax_ret.set_ylabel("return (mean ± std over seeds)")
+    ax_ret.set_ylabel("return (mean ± sample std over seeds)")
     ax_ret.set_title(f"{env}, {label}: variants")
     ax_ret.legend(fontsize=8)
     ax_kl.set_ylabel("KL(pi_k+1 || pi_k) per update")

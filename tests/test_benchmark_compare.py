@@ -54,9 +54,9 @@ def test_compare_table_has_the_hand_computed_numbers(variants: list[str], tmp_pa
     table = pd.read_csv(out / "compare.csv")
     paper, kl5 = (table[table["variant"] == name].iloc[0] for name in ("paper", "kl5"))
     assert paper["changes"] == "(reference)" and kl5["changes"] == "kl_weight:5.0"
-    # finals 500, 300 -> 400 ± 100; per-seed means 227.5 and 202.5 -> 215 ± 12.5
-    assert (paper["final_mean"], paper["final_std"]) == pytest.approx((400.0, 100.0))
-    assert (paper["auc_mean"], paper["auc_std"]) == pytest.approx((215.0, 12.5))
+    # finals 500, 300 -> 400 ± 100 sqrt(2) (sample std); per-seed means 227.5 and 202.5 -> 215 ± 12.5 sqrt(2)
+    assert (paper["final_mean"], paper["final_std"]) == pytest.approx((400.0, 100.0 * np.sqrt(2)))
+    assert (paper["auc_mean"], paper["auc_std"]) == pytest.approx((215.0, 12.5 * np.sqrt(2)))
     # oscillation: (190 + 0 + 300) / 3 and (190 + 100 + 0) / 3 -> mean 130
     assert paper["oscillation_mean"] == pytest.approx(130.0)
     assert paper["first_at_threshold"] == "400 never" and kl5["first_at_threshold"] == "200 200"
@@ -66,7 +66,7 @@ def test_compare_table_has_the_hand_computed_numbers(variants: list[str], tmp_pa
     assert paper["policy_entropy_late"] == pytest.approx(0.35)
     assert kl5["kl_late"] == pytest.approx((1.0 + 4.0) / 2)
     md = (out / "compare.md").read_text()
-    assert "| kl5 | `kl_weight:5.0` | 2 | 500 ± 0 |" in md
+    assert "| kl5 | `kl_weight:5.0` | 2 | 500 ± 0 |" in md and "| paper | `(reference)` | 2 | 400 ± 141 |" in md
     assert (out / "CartPole-v1_staq.png").read_bytes()[:4] == b"\x89PNG"
 
 
