@@ -476,6 +476,7 @@ def plot_curves(ax: object, env: str, labels: Iterable[str], bands: dict, colors
         timesteps, mean, ci, n_seeds = bands[(env, label)]
         ax.plot(timesteps, mean, label=f"{label} ({n_seeds})", color=colors[label])  # type: ignore[attr-defined]
         ax.fill_between(timesteps, ci[0], ci[1], color=colors[label], alpha=0.2)  # type: ignore[attr-defined]
+    ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}K")  # type: ignore[attr-defined]
     if baseline is not None:
         best = baseline["best_constant"]
         for policy, name, style in (("random", "uniform random", "--"), (best, f"constant {best[9:]} (best)", ":")):
@@ -522,8 +523,8 @@ def write_curves(
         handles = [plt.Line2D([], [], color=colors[label], label=label) for label in labels]
         handles += [plt.Line2D([], [], color="black", ls="--", label="uniform random"),
                     plt.Line2D([], [], color="black", ls=":", label="best constant action")]  # fmt: skip
-        fig.legend(handles=handles, loc="lower center", ncol=min(len(labels), 8), bbox_to_anchor=(0.5, -0.02))
-        fig.tight_layout(rect=(0, 0.05, 1, 1))
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), bbox_to_anchor=(0.5, 0.0))
+        fig.tight_layout(rect=(0, 0.1, 1, 1))
         path = out / "curves" / "all.png"
         _save(fig, path)
         paths.append(path)
