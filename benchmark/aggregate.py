@@ -55,15 +55,25 @@ def interval(
     func: Callable[..., np.ndarray],
     reps: int = BOOTSTRAP_REPS,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """``rliable.library.get_interval_estimates`` with the report's fixed seed: ``(points, cis (2, ...))``."""
+    """``rliable.library.get_interval_estimates`` with the report's fixed seed: ``(points, cis (2, ...))``.
+
+    rliable 1.2's ``StratifiedBootstrap.update_indices`` draws from numpy's global generator whatever
+    ``random_state`` says, so that generator is seeded for each key's call and restored afterwards; each key's
+    interval is then the same whatever the other keys and whatever ran before.
+    """
     from rliable import library as rly
 
     points, cis = {}, {}
-    for key, value in scores.items():  # one fresh generator per key: a key's interval ignores the others
-        with warnings.catch_warnings():  # arch: "random_state is deprecated", the argument rliable passes
-            warnings.simplefilter("ignore", FutureWarning)
-            p, c = rly.get_interval_estimates({key: value}, func, reps=reps,
-                                              random_state=np.random.RandomState(BOOTSTRAP_SEED))  # fmt: skip
+    for key, value in scores.items():
+        state = np.random.get_state()
+        np.random.seed(BOOTSTRAP_SEED)
+        try:
+            with warnings.catch_warnings():  # arch: "random_state is deprecated", the argument rliable passes
+                warnings.simplefilter("ignore", FutureWarning)
+                p, c = rly.get_interval_estimates({key: value}, func, reps=reps,
+                                                  random_state=np.random.RandomState(BOOTSTRAP_SEED))  # fmt: skip
+        finally:
+            np.random.set_state(state)
         points[key], cis[key] = np.asarray(p[key]), np.asarray(c[key])
     return points, cis
 

@@ -105,8 +105,14 @@ def test_vectorised_metrics_equal_rliables_own_functions() -> None:
 
 
 def test_intervals_are_reproducible_and_the_mean_ci_of_a_single_env_resamples_its_runs() -> None:
+    values = [0.2, 1.2, 0.2, 0.4, 0.0, 0.0, 0.0, 0.2, 0.2, 0.4]  # rliable draws from numpy's global generator
+    first = aggregate.mean_ci(values)
+    np.random.seed(123)
+    assert aggregate.mean_ci(values) == first and aggregate.mean_ci(values) == first
+    state = np.random.get_state()[1].copy()
+    aggregate.mean_ci(values)
+    np.testing.assert_array_equal(np.random.get_state()[1], state)  # the caller's generator is left as it was
     values = [30.0, 60.0, 30.0]
-    assert aggregate.mean_ci(values) == aggregate.mean_ci(values)
     mean, low, high = aggregate.mean_ci(values)
     assert mean == pytest.approx(40.0) and (low, high) == (30.0, 60.0)  # P(all 30) = 0.30, P(all 60) = 0.04
     assert aggregate.mean_ci([5.0, 5.0]) == (5.0, 5.0, 5.0)
