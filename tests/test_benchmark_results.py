@@ -1,6 +1,7 @@
 """The committed result blocks: each block's README names one ``benchmark.run`` command per run folder, and a dry
 run of that command plans exactly the block's job folders (same identities: label, env, seed, budget,
-evaluation protocol, overrides)."""
+evaluation protocol, overrides). A block still being made starts its README with ``**Status: N of M jobs
+complete**``: its N jobs are among the command's M."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 from benchmark import run as bench_run
 
 RESULTS = Path(__file__).resolve().parent.parent / "benchmark" / "results"
+STATUS = re.compile(r"^\*\*Status: (\d+) of (\d+) jobs complete\*\*", re.MULTILINE)
 COMMAND = re.compile(r"^\s*(python -m benchmark\.run (?:[^\n]*\\\n)*[^\n]*)", re.MULTILINE)
 
 
@@ -41,4 +43,10 @@ def test_each_run_folder_has_one_readme_command_whose_dry_run_plans_exactly_its_
     committed = {
         str(p.parent.relative_to(RESULTS / folder / "jobs")) for p in (RESULTS / folder / "jobs").glob("**/job.json")
     }
-    assert planned == committed, (sorted(planned - committed)[:3], sorted(committed - planned)[:3])
+    readme = RESULTS / folder / "README.md"
+    status = STATUS.search(readme.read_text()) if readme.is_file() else None
+    if status is not None:  # a block still being made says so: its jobs are some of the command's
+        assert (int(status.group(1)), int(status.group(2))) == (len(committed), len(planned))
+        assert committed <= planned, sorted(committed - planned)[:3]
+    else:
+        assert planned == committed, (sorted(planned - committed)[:3], sorted(committed - planned)[:3])
