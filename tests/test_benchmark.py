@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmark import report
+from benchmark import atomicdir, report
 from benchmark import run as bench_run
 from benchmark.grid import Job, build_command, conf_name, expand_grid, job_conf_file, parse_algo_label
 from benchmark.launchers import (
@@ -239,6 +239,25 @@ def test_cpu_memory_ablation_fills_every_stack_and_runs_with_it_full() -> None:
         assert updates - int(params["memory_size"]) >= updates // 5, (job.label, updates)
 
 
+def test_cpu_staq_paper_preset_runs_staqs_config_file_unchanged_at_the_cpu_budget() -> None:
+    import yaml
+
+    preset, cpu = get_preset("cpu-staq-paper"), get_preset("cpu")
+    jobs = preset.jobs()
+    assert {job.label for job in jobs} == {"staq"} and preset.envs == ("CartPole-v1", "Acrobot-v1")
+    assert preset.seeds == (0, 1, 2) and not preset.overrides and all(not job.hyperparams for job in jobs)
+    assert (preset.steps, preset.eval_freq, preset.eval_episodes) == (cpu.steps, cpu.eval_freq, cpu.eval_episodes)
+    # what the jobs run is the config file: the paper's Table 5 (classic column) on both envs
+    config = yaml.safe_load(job_conf_file(jobs[0]).read_text())
+    for env in preset.envs:
+        entry = {**config["CartPole-v1"], **config[env]}
+        assert (entry["memory_size"], entry["policy_update_interval"]) == (300, 5000)
+        assert (entry["ent_weight_initial"], entry["ent_weight_final"], entry["ent_decay_steps"]) == (2.0, 0.4, 500_000)
+        assert "learning_starts" not in entry  # the paper gives none for StaQ: the class default
+    # a job of this preset is not a job of the cpu preset (another identity, another folder)
+    assert not {job.relpath for job in jobs} & {job.relpath for job in cpu.jobs()}
+
+
 def test_preset_fields_can_be_replaced_from_the_command_line(tmp_path: Path) -> None:
     args = bench_run.parse_args(["--preset", "smoke", "--envs", "CartPole-v1", "--steps", "500", "--out", "x",
                                  "--hyperparams", "ppo.n_epochs:2", "gamma:0.9"])  # fmt: skip
@@ -286,7 +305,12 @@ def test_source_version_sees_uncommitted_changes_and_trees_without_git(tmp_path:
     head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert source_version(repo) == {"commit": head, "dirty": False}
     (repo / "notes.txt").write_text("not source\n")  # outside SOURCE_PATHS: still clean
+    (repo / "benchmark" / "results" / "block").mkdir(parents=True)  # results being added: not code
+    (repo / "benchmark" / "results" / "block" / "baseline.json").write_text("{}\n")
     assert source_version(repo)["dirty"] is False
+    (repo / "benchmark" / "run.py").write_text("b = 1\n")
+    assert source_version(repo)["dirty"] is True
+    (repo / "benchmark" / "run.py").unlink()
     (repo / "staq_sb3" / "x.py").write_text("a = 2\n")
     assert source_version(repo) == {"commit": head, "dirty": True}
 
@@ -574,7 +598,7 @@ def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_
 def test_without_an_atomic_swap_the_report_still_replaces_the_previous_one_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(report, "_exchange", lambda a, b: False)  # no renameat2: two renames
+    monkeypatch.setattr(atomicdir, "_exchange", lambda a, b: False)  # no renameat2: two renames
     run_dir = tmp_path / "run"
     _write_run(run_dir, "staq-M1", "CartPole-v1", 0, [100, 200], [1, 2])
     first = report.write_report(run_dir)
@@ -638,19 +662,34 @@ def _write_run(out: Path, label: str, env: str, seed: int, timesteps: list[int],
     (directory / DONE).write_text(json.dumps({"job": job.identity(), "returncode": 0, "evaluations": evaluations}))
 
 
+def _write_baseline(directory: Path, env: str, random: list[float], constants: list[list[float]]) -> None:
+    """A hand-made benchmark.baselines file: per-seed evaluations of the random policy and of each action."""
+    policies = {"random": {"per_seed": random}} | {f"constant-{a}": {"per_seed": c} for a, c in enumerate(constants)}
+    best = max((name for name in policies if name != "random"), key=lambda n: np.mean(policies[n]["per_seed"]))
+    directory.mkdir(parents=True, exist_ok=True)
+    data = {"env": env, "episodes": 2, "seeds": list(range(len(random))), "policies": policies, "best_constant": best}
+    (directory / f"{env.replace('/', '-')}.json").write_text(json.dumps(data))
+
+
 @pytest.fixture
-def hand_made_run(tmp_path: Path) -> Path:
+def hand_made_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     out = tmp_path / "hand"
     t = [100, 200, 300]
-    # CartPole-v1 staq: finals 30, 60, 30 -> mean 40, std sqrt((100 + 400 + 100) / 3) = sqrt(200)
-    #   oscillation per seed: (10 + 10) / 2 = 10, (20 + 20) / 2 = 20, 0 -> mean 10, std sqrt(200 / 3)
+    # baselines: CartPole-v1 random 20 (seeds 10, 30: sample std 14.1), constant actions 9 and 11 -> best is 1;
+    # LunarLander-v3 random -180; none for DiscreteHopper-v4
+    _write_baseline(tmp_path / "baselines", "CartPole-v1", [10.0, 30.0], [[9.0, 9.0], [10.0, 12.0]])
+    _write_baseline(tmp_path / "baselines", "LunarLander-v3", [-170.0, -190.0], [[-500.0, -500.0]])
+    monkeypatch.setattr(report, "BASELINES_DIR", tmp_path / "baselines")
+    # CartPole-v1 staq: finals 30, 60, 30 -> mean 40, sample std sqrt((100 + 400 + 100) / 2) = sqrt(300),
+    #   normalised (40 - 20) / (500 - 20); 95% bootstrap CI [30, 60] (P(all three 30) = 0.30, P(all 60) = 0.04)
+    #   oscillation per seed: (10 + 10) / 2 = 10, (20 + 20) / 2 = 20, 0 -> mean 10, sample std 10
     _write_run(out, "staq", "CartPole-v1", 0, t, [10, 20, 30])
     _write_run(out, "staq", "CartPole-v1", 1, t, [20, 40, 60])
     _write_run(out, "staq", "CartPole-v1", 2, t, [30, 30, 30])
-    # CartPole-v1 dqn: finals 100, 0 -> mean 50, std 50; oscillation (100 + 0) / 2 = 50 and 0 -> mean 25
+    # CartPole-v1 dqn: finals 100, 0 -> mean 50, sample std 50 sqrt(2); oscillation 50 and 0 -> mean 25
     _write_run(out, "dqn", "CartPole-v1", 0, t, [0, 100, 100])
     _write_run(out, "dqn", "CartPole-v1", 1, t, [0, 0, 0])
-    # LunarLander-v3 ppo (paper's v2 value 227), one seed: final -10, std 0, oscillation (15 + 15) / 2 = 15
+    # LunarLander-v3 ppo (paper's v2 value 227, best 285), one seed: final -10, no std, oscillation 15
     _write_run(out, "ppo", "LunarLander-v3", 4, t, [-10, -25, -10])
     # Memory ablation on DiscreteHopper-v4 (Hopper-v4 in the paper; n/a for ablation labels)
     _write_run(out, "staq-M1", "DiscreteHopper-v4", 0, t, [1, 2, 3])
@@ -664,27 +703,37 @@ def hand_made_run(tmp_path: Path) -> Path:
     return out
 
 
-def test_report_on_a_hand_made_run_dir_computes_means_stds_and_paper_values(hand_made_run: Path) -> None:
+def test_report_on_a_hand_made_run_dir_computes_means_cis_sample_stds_and_paper_values(hand_made_run: Path) -> None:
     written = report.write_report(hand_made_run)
-    table = {(r.env, r.algo): r for r in report.final_table(report.group_runs(report.load_run(hand_made_run)[0])[0])
-             .itertuples()}  # fmt: skip
+    csv = report.pd.read_csv(written["results_csv"])
+    table = {(r.env, r.algo): r for r in csv.itertuples()}
     staq = table[("CartPole-v1", "staq")]
-    assert staq.n_seeds == 3 and staq.steps == "300" and staq.seeds == "0 1 2"
-    assert staq.final_mean == pytest.approx(40.0) and staq.final_std == pytest.approx(math.sqrt(200.0))
-    assert staq.paper == 500
+    assert staq.n_seeds == 3 and str(staq.steps) == "300" and staq.seeds == "0 1 2"
+    assert staq.final_mean == pytest.approx(40.0) and staq.final_sd == pytest.approx(math.sqrt(300.0))
+    assert (staq.final_ci_low, staq.final_ci_high) == (30.0, 60.0)
+    assert staq.normalised == pytest.approx(20.0 / 480.0) and staq.paper == 500
     dqn = table[("CartPole-v1", "dqn")]
-    assert (dqn.final_mean, dqn.final_std, dqn.paper) == (pytest.approx(50.0), pytest.approx(50.0), 463)
+    assert (dqn.final_mean, dqn.final_sd, dqn.paper) == (pytest.approx(50.0), pytest.approx(50.0 * math.sqrt(2)), 463)
     ppo = table[("LunarLander-v3", "ppo")]
-    assert (ppo.final_mean, ppo.final_std, ppo.paper, ppo.n_seeds) == (pytest.approx(-10.0), 0.0, 227, 1)
-    assert table[("DiscreteHopper-v4", "dqn")].paper == 2279
+    assert (ppo.final_mean, ppo.paper, ppo.n_seeds) == (pytest.approx(-10.0), 227, 1) and math.isnan(ppo.final_sd)
+    assert ppo.normalised == pytest.approx(170.0 / 465.0)
+    hopper = table[("DiscreteHopper-v4", "dqn")]
+    assert hopper.paper == 2279 and math.isnan(hopper.normalised)  # no baseline for Hopper: not normalised
     assert math.isnan(table[("DiscreteHopper-v4", "staq-M1")].paper)
     assert len(table) == 6
 
-    csv = report.pd.read_csv(written["results_csv"])
-    assert len(csv) == 6 and set(csv.columns) >= {"env", "algo", "n_seeds", "steps", "final_mean", "final_std", "paper"}
     markdown = Path(written["results_md"]).read_text()
-    assert "| CartPole-v1 | staq | 40.0 ± 14.1 | 500 | 3 | 300 |" in markdown
-    assert "| DiscreteHopper-v4 | staq-M50 | 9.0 ± 0.0 | n/a | 1 | 300 |" in markdown
+    assert "| CartPole-v1 | staq | 40.0 | [30.0, 60.0] | 17.3 | 0.04 | 500 | 0 1 2 | 300 |" in markdown
+    assert "| DiscreteHopper-v4 | staq-M50 | 9.0 | [9.0, 9.0] | n/a | n/a | n/a | 0 | 300 |" in markdown
+    # each env's baselines follow its algorithms: random 20 (sample std 14.14), the best constant action 1 (11)
+    lines = markdown.splitlines()
+    cartpole = [line for line in lines if line.startswith("| CartPole-v1 |")]
+    assert cartpole[-2].startswith("| CartPole-v1 | uniform random | 20.00 | [10.00, 30.00] | 14.14 | 0 |")
+    assert cartpole[-1].startswith("| CartPole-v1 | constant action 1 (best) | 11.00 |")
+    assert "| LunarLander-v3 | uniform random | -180.00 |" in markdown
+    assert not [line for line in lines if line.startswith("| DiscreteHopper-v4 | uniform")]
+    notes = Path(written["report_md"]).read_text().split("## Notes")[1]
+    assert "DiscreteHopper-v4: no baseline or no paper value" in notes
 
 
 def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand_made_run: Path) -> None:
@@ -694,7 +743,7 @@ def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand
     assert staq.oscillation.tolist() == pytest.approx([10.0, 20.0, 0.0])
     summary = report.pd.read_csv(written["oscillation_csv"]).set_index(["env", "algo"])
     assert summary.loc[("CartPole-v1", "staq"), "oscillation_mean"] == pytest.approx(10.0)
-    assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_std"] == pytest.approx(10.0)  # sample std
     assert summary.loc[("CartPole-v1", "dqn"), "oscillation_mean"] == pytest.approx(25.0)
     assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_mean"] == pytest.approx(15.0)
     assert math.isnan(report.oscillation(np.array([3.0])))
@@ -704,11 +753,12 @@ def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand
     dqn = per_run[(per_run.env == "CartPole-v1") & (per_run.algo == "dqn")].sort_values("seed")
     assert dqn.oscillation_late.tolist() == [0.0, 0.0] and dqn.worst_late.tolist() == [100.0, 0.0]
     assert summary.loc[("CartPole-v1", "dqn"), "worst_late_mean"] == pytest.approx(50.0)
-    assert summary.loc[("CartPole-v1", "staq"), "oscillation_late_std"] == pytest.approx(math.sqrt(200.0 / 3.0))
+    assert summary.loc[("CartPole-v1", "staq"), "oscillation_late_std"] == pytest.approx(10.0)
     assert summary.loc[("LunarLander-v3", "ppo"), "oscillation_late_mean"] == pytest.approx(15.0)
     markdown = Path(written["oscillation_md"]).read_text()
-    assert "| CartPole-v1 | staq | 10.0 ± 8.2 | 10.0 ± 8.2 | 30.0 ± 8.2 | 3 |" in markdown
-    assert "| CartPole-v1 | dqn | 25.0 ± 25.0 | 0.0 ± 0.0 | 50.0 ± 50.0 | 2 |" in markdown
+    assert "| CartPole-v1 | staq | 10.0 ± 10.0 | 10.0 ± 10.0 | 30.0 ± 10.0 | 3 |" in markdown
+    assert "| CartPole-v1 | dqn | 25.0 ± 35.4 | 0.0 ± 0.0 | 50.0 ± 70.7 | 2 |" in markdown
+    assert "| LunarLander-v3 | ppo | 15.0 ± n/a |" in markdown  # one seed: no std
 
 
 def test_report_stability_deviation_is_centred_on_the_across_seed_mean() -> None:
@@ -730,12 +780,36 @@ def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run:
     ablation = report.pd.read_csv(written["ablation_csv"])
     assert ablation.M.tolist() == [1, 50]
     assert ablation.final_mean.tolist() == pytest.approx([4.0, 9.0])
-    assert ablation.final_std.tolist() == pytest.approx([1.0, 0.0])
+    assert ablation.final_std[0] == pytest.approx(math.sqrt(2.0)) and math.isnan(ablation.final_std[1])
     # second half of the 300-step budget (evaluations at 200 and 300): M1 runs 2.5 and 3.5, M50 7
     assert ablation.late_mean.tolist() == pytest.approx([3.0, 7.0])
-    assert ablation.late_std.tolist() == pytest.approx([0.5, 0.0])
+    assert ablation.late_std[0] == pytest.approx(math.sqrt(0.5)) and math.isnan(ablation.late_std[1])
     text = Path(written["report_md"]).read_text()
     assert "curves/CartPole-v1.png" in text and "ablation_memory/DiscreteHopper-v4.png" in text
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "truncated member"])
+def test_a_damaged_evaluations_file_is_noted_and_skipped_and_the_report_is_still_written(
+    hand_made_run: Path, damage: str
+) -> None:
+    _write_run(hand_made_run, "trpo", "CartPole-v1", 0, [100, 200, 300], [1, 2, 3])
+    (path,) = hand_made_run.glob("jobs/CartPole-v1/trpo/*/zoo/**/evaluations.npz")
+    data = path.read_bytes()
+    damaged = {
+        "truncated": data[: len(data) // 2],  # the zip's central directory is gone: BadZipFile
+        "empty": b"",  # EOFError
+        "garbage": b"not an npz file at all" * 10,
+        # the central directory kept, a member's bytes cut: the error comes when the array is read
+        "truncated member": data[:40] + data[-200:],
+    }[damage]
+    path.write_bytes(damaged)
+    records, notes = report.load_run(hand_made_run)
+    assert "trpo" not in {r.job.label for r in records} and len(records) == 10  # the other jobs are all read
+    (note,) = [n for n in notes if "trpo" in n]
+    assert "evaluations.npz" in note
+    written = report.write_report(hand_made_run)
+    text = Path(written["report_md"]).read_text()
+    assert "trpo" in text.split("## Notes")[1] and "| CartPole-v1 | staq |" in text
 
 
 def test_report_cli_errors_clearly_on_a_directory_without_jobs(
@@ -812,14 +886,15 @@ def test_ray_launcher_copies_results_back_without_a_shared_file_system(
     assert all((job_dir(out, j) / FAILED).is_file() for j in jobs if j.env == "Fail-v0")
 
 
-def test_results_summary_keeps_a_decimal_for_small_returns() -> None:
+def test_results_table_keeps_a_decimal_for_small_returns() -> None:
+    row = {"n_seeds": 2, "steps": "60000", "seeds": "0 1", "normalised": math.nan, "final_sd": 1.0}
     table = report.pd.DataFrame(
         [
-            {"env": "MinAtar/Breakout-v1", "algo": "staq", "final_mean": 4.62, "final_std": 0.21, "paper": 37.0,
-             "n_seeds": 2, "steps": "60000"},
-            {"env": "CartPole-v1", "algo": "staq", "final_mean": 337.04, "final_std": 194.7, "paper": 500.0,
-             "n_seeds": 3, "steps": "150000"},
+            {"env": "MinAtar/Breakout-v1", "algo": "staq", "final_mean": 4.62, "final_ci_low": 4.4,
+             "final_ci_high": 4.8, "paper": 37.0, **row},
+            {"env": "CartPole-v1", "algo": "staq", "final_mean": 337.04, "final_ci_low": 63.0,
+             "final_ci_high": 500.0, "paper": 500.0, **row},
         ]
     )  # fmt: skip
-    summary = report.results_markdown(table).split("## Summary")[1]
-    assert "4.6 ± 0.2 (paper 37)" in summary and "337 ± 195 (paper 500)" in summary
+    markdown = report.results_markdown(table)
+    assert "| staq | 4.6 | [4.4, 4.8] | 1.0 |" in markdown and "| staq | 337 | [63, 500] | 1 |" in markdown
