@@ -36,7 +36,7 @@ extensions = [
     "benchmark_tables",  # docs/_ext/benchmark_tables.py: tables read from benchmark/ when the docs are built
 ]
 templates_path: list[str] = []
-exclude_patterns = ["_build", "README-proposed.md", "Thumbs.db", ".DS_Store"]
+exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 source_suffix = {".rst": "restructuredtext"}
 root_doc = "index"
 language = "en"

@@ -2,7 +2,7 @@
 
 - ``docs/`` builds with Sphinx, warnings as errors (skipped, with the reason, where Sphinx is not installed:
   ``pip install -e ".[docs]"``), and its API reference holds every public name of the package.
-- Every Python code block of ``docs/**/*.rst``, ``README.md`` and ``docs/README-proposed.md`` runs, in a
+- Every Python code block of ``docs/**/*.rst``, ``README.md`` runs, in a
   fresh namespace and a temporary folder, with ``learn()`` capped at ``STAQ_SB3_DOCS_MAX_STEPS`` environment
   steps (default 300; a budget cap only: the examples' own arguments are untouched) and ``evaluate_policy`` at
   2 episodes.
@@ -14,7 +14,7 @@
 - Every cell of the "Can I use?" tables is tried; the logger keys that the pages list are the keys the
   algorithms record; the StaQ page's Hyperparameters table lists every argument StaQ adds to SB3's, with its
   default.
-- ``docs/README-proposed.md`` keeps README.md's two commands, and its links resolve from the repository root.
+- ``README.md`` keeps the two commands (the test one is what ``.ci/run`` runs), and its links resolve.
 """
 
 from __future__ import annotations
@@ -108,11 +108,9 @@ def _markdown_blocks(path: Path) -> list[Block]:
     return blocks
 
 
-PROPOSED_README = DOCS / "README-proposed.md"  # until it replaces README.md
 DOC_FILES = [
     *sorted(DOCS.rglob("*.rst")),
     ROOT / "README.md",
-    *([PROPOSED_README] if PROPOSED_README.is_file() else []),
 ]
 BLOCKS = [block for path in DOC_FILES for block in (_rst_blocks if path.suffix == ".rst" else _markdown_blocks)(path)]
 PYTHON_BLOCKS = [block for block in BLOCKS if block.language == "python"]
@@ -589,21 +587,20 @@ def test_the_hyperparameter_table_lists_every_staq_argument_with_its_default() -
     assert len(listed) >= 20 and own <= listed, f"StaQ arguments missing from the table: {sorted(own - listed)}"
 
 
-# ------------------------------------------------------------------------------------------------ the README swap
+# ------------------------------------------------------------------------------------------------ the README
 def _section(markdown: str, title: str) -> str:
     return markdown.split(f"\n## {title}\n")[1].split("\n## ")[0]
 
 
-@pytest.mark.skipif(not PROPOSED_README.is_file(), reason="docs/README-proposed.md has replaced README.md")
-def test_the_proposed_readme_keeps_the_two_commands_and_its_links_resolve() -> None:
+def test_the_readme_keeps_the_two_commands_ci_runs_and_its_links_resolve() -> None:
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    proposed = PROPOSED_README.read_text(encoding="utf-8")
-
-    def commands(markdown: str) -> list[str]:
-        return re.findall(r"```bash\n(.*?)```", _section(markdown, "Two commands"), flags=re.DOTALL)
-
-    assert len(commands(readme)) == 2 and commands(proposed) == commands(readme)
-    links = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", proposed)
+    commands = re.findall(r"```bash\n(.*?)```", _section(readme, "Two commands"), flags=re.DOTALL)
+    assert len(commands) == 2
+    setup, test = (c.strip() for c in commands)
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    assert test in ci.splitlines()  # CI runs exactly the README's test command
+    assert "pip install torch==2.13.0" in setup and 'pip install -e ".[dev]"' in setup  # and sets up as it says
+    links = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", readme)
     local = [link for link in links if not re.match(r"\w+://", link)]
     assert local and all((ROOT / link).exists() for link in local), [
         link for link in local if not (ROOT / link).exists()

@@ -2,7 +2,7 @@
 the pages, so they follow the code and the committed results; a missing or malformed source fails the build).
 
 ``.. results-table:: PATH``: a committed benchmark table (``benchmark.report``'s ``results.csv``) as an
-env x algorithm table of "final mean ± std (paper value)". ``PATH`` is relative to the page, as for
+env x algorithm table of "final mean [95% bootstrap CI over seeds] (paper value)". ``PATH`` is relative to the page, as for
 ``csv-table``. Options: ``:algos:`` the column labels to show, in order (default: every label of the file,
 the paper's algorithms first); ``:envs:`` the rows to show (default: every env of the file, in its order);
 ``:caption:``.
@@ -29,7 +29,7 @@ from sphinx.util.docutils import SphinxDirective
 
 PAPER_ORDER = ("staq", "ppo", "trpo", "mdqn", "dqn")
 NAMES = {"staq": "StaQ", "ppo": "PPO", "trpo": "TRPO", "mdqn": "M-DQN", "dqn": "DQN"}
-REQUIRED = ("env", "algo", "final_mean", "final_std", "paper", "n_seeds")
+REQUIRED = ("env", "algo", "final_mean", "final_ci_low", "final_ci_high", "paper", "n_seeds")
 
 
 def _number(text: str, digits: int) -> str:
@@ -40,7 +40,8 @@ def _number(text: str, digits: int) -> str:
 def _cell(row: dict[str, str]) -> str:
     mean = float(row["final_mean"])
     digits = 0 if abs(mean) >= 100 else 1  # as benchmark.report's summary (MinAtar returns are small)
-    cell = f"{_number(row['final_mean'], digits)} ± {_number(row['final_std'], digits)}"
+    low, high = _number(row["final_ci_low"], digits), _number(row["final_ci_high"], digits)
+    cell = f"{_number(row['final_mean'], digits)} [{low}, {high}]"
     paper = row["paper"].strip()
     if paper and not math.isnan(float(paper)):
         cell += f" (paper {float(paper):g})"
@@ -76,7 +77,9 @@ class ResultsTable(SphinxDirective):
             if not any((env, algo) in by_cell for algo in algos):
                 raise self.error(f"results-table: {path} has no row for env {env!r} and algos {algos}")
         seeds = sorted({by_cell[key]["n_seeds"] for key in by_cell if key[0] in envs and key[1] in algos})
-        caption = self.options.get("caption", f"Final return, mean ± std over {'/'.join(seeds)} seeds")
+        caption = self.options.get(
+            "caption", f"Final return, mean [95% bootstrap CI] over {'/'.join(seeds)} seeds (paper, 5M steps)"
+        )
         lines = [f".. list-table:: {caption}", "   :header-rows: 1", "   :widths: auto", ""]
         lines.append("   * - env")
         lines += [f"     - {NAMES.get(algo, algo)}" for algo in algos]
