@@ -57,8 +57,9 @@ def test_conv_throughput_rows_report_ratios() -> None:
     rows = throughput.conv_acting(th.device("cpu"), repeats=1, kinds=("minatar",), memory_size=4)
     assert [r.name for r in rows] == [
         "stack bytes / raw bytes of M=4 networks, MinAtar-sized CNN",
+        "stack bytes, M=4, MinAtar-sized CNN: float16 / float32",
         "acting forward, batch 1, M=4, MinAtar-sized CNN / bandwidth floor",
         "acting forward, batch 8, M=4, MinAtar-sized CNN / bandwidth floor",
     ]
-    assert rows[0].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
-    assert all("vmap of functional_call" in r.detail for r in rows[1:])  # both paths, side by side
+    assert rows[0].met and rows[1].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
+    assert all("vmap of functional_call" in r.detail for r in rows[2:])  # both paths, side by side

@@ -110,7 +110,7 @@ def test_buffer_rejects_continuous_actions():
         LogitsReplayBuffer(10, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (2,)))
 
 
-def test_a_row_being_written_is_waited_for_and_a_failed_one_raises():
+def test_a_row_being_written_is_waited_for_and_a_failed_one_is_stale_until_rewritten():
     import threading
 
     buffer = LogitsReplayBuffer(10, spaces.Box(-1, 1, (2,), np.float32), spaces.Discrete(3), device="cpu")
@@ -125,5 +125,9 @@ def test_a_row_being_written_is_waited_for_and_a_failed_one_raises():
     buffer.begin_row(row)
     buffer.fail_row(row, MemoryError("boom"))
     assert not buffer.samples_at(np.array([0]), np.array([0])).next_logits.any()  # other rows are readable
-    with pytest.raises(RuntimeError, match=f"replay row {row} could not be computed"):
-        buffer.samples_at(np.array([row]), np.array([0]))
+    assert buffer.stale_rows == {row}
+    with pytest.raises(RuntimeError, match=rf"replay rows \[{row}\] have no logits yet"):
+        buffer.samples_at(np.array([row]), np.array([0]))  # never read as if it were computed
+    buffer.write_row(row, th.full((1, 3), 2.0))
+    assert not buffer.stale_rows
+    assert th.equal(buffer.samples_at(np.array([row]), np.array([0])).next_logits, th.full((1, 3), 2.0))
