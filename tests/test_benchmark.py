@@ -826,6 +826,7 @@ def _zoo_available() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("staq_sb3.zoo", "staq_sb3.staq", "staq_sb3.mdqn"))
 
 
+@pytest.mark.slow  # every algorithm for 3000 steps: minutes (the Ray launcher's test runs smoke jobs by default)
 @pytest.mark.skipif(not _zoo_available(), reason="staq_sb3.zoo / StaQ / MDQN not importable yet")
 def test_smoke_preset_end_to_end(tmp_path: Path) -> None:
     """Every algorithm of the smoke preset trains through RL-Zoo, then the report has every (env, algo) cell."""
