@@ -9,11 +9,13 @@ import torch as th
 from rounding import assert_within, stack_reference
 from templates import TinyEnv
 
-from staq_sb3 import StaQ
+from staq_sb3 import StaQ, kernels
 from staq_sb3.policies import PreprocessedQNet
 
 DATA = Path(__file__).parent / "data"
 MODELS = ["mlp", "mlp_leaky", "dict_vector", "minatar", "batchnorm"]
+SAVED_WITH = "AVX2"
+"""The native kernel that computed the saved logits (make_saved_models.py ran on an AVX2 CPU)."""
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -23,15 +25,14 @@ def test_a_model_saved_by_the_old_layouts_loads_and_acts_as_it_did(name):
     assert model._n_policy_updates == saved["n_policy_updates"] == 4 and model.actor.full
     with th.no_grad():
         logits = model.policy.logits(saved["obs"])
-    if name in ("mlp", "mlp_leaky", "dict_vector"):  # the MLP path: the same kernel on the same weights
+    x = model.policy.preprocess(saved["obs"])
+    _, xi_ref, _, xi_bound = stack_reference(model.actor, PreprocessedQNet(model.q_net), x)
+    assert_within(logits, xi_ref, xi_bound, "today's")  # both equal the stored networks' to float32 rounding
+    assert_within(saved["logits"], xi_ref, xi_bound, "the old code's")
+    kernel = kernels.load()
+    if name in ("mlp", "mlp_leaky", "dict_vector") and kernel is not None and kernel.isa == SAVED_WITH:
         assert model.actor.evaluator_name == "mlp"
-        assert th.equal(logits, saved["logits"])
-    else:  # another evaluation order than the old code's: equal to float32 rounding of both
-        _, xi_ref, _, xi_bound = stack_reference(
-            model.actor, PreprocessedQNet(model.q_net), model.policy.preprocess(saved["obs"])
-        )
-        assert_within(logits, xi_ref, xi_bound, "today's")
-        assert_within(saved["logits"], xi_ref, xi_bound, "the old code's")
+        assert th.equal(logits, saved["logits"])  # the MLP path: the same kernel on the same weights, bit for bit
     # and it goes on learning, saving in today's layout
     model.set_env(TinyEnv(model.observation_space))
     model.learn(30, reset_num_timesteps=False)
