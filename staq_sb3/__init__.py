@@ -7,7 +7,7 @@ from staq_sb3.stacked import QStack, TwinTargets
 from staq_sb3.staq import StaQ
 from staq_sb3.torch_layers import MinAtarCNN
 
-__version__ = "0.2.0"
+__version__ = "0.2.1a0"
 
 # The paper's environment ids (discretised MuJoCo, MinAtar with the 5000-step cap); cheap and idempotent
 register_envs()

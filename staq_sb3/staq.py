@@ -10,6 +10,7 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
@@ -510,13 +511,12 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
             with threads_beside_worker(self._worker_in_use()) as self._main_threads:
                 super().learn(
                     total_timesteps=total_timesteps,
-                    callback=callback,
+                    callback=_with_final_update(callback),
                     log_interval=log_interval,
                     tb_log_name=tb_log_name,
                     reset_num_timesteps=reset_num_timesteps,
                     progress_bar=progress_bar,
                 )
-                self._end_iteration_if_due()  # a budget that ends on an iteration's last step
         finally:
             self._acting.join()
             self._main_threads = None
@@ -569,3 +569,22 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), _CriticLog(), None
         model._tuner, model._last_decision, model._main_threads = OverlapTuner(), None, None
         return model
+
+
+class _FinalPolicyUpdate(BaseCallback):
+    """A budget that ends on an iteration's last step ends that iteration: its policy update is applied before
+    the user's callbacks see the end of training (a model saved at ``on_training_end`` is the returned one)."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        self.model._end_iteration_if_due()
+
+
+def _with_final_update(callback: MaybeCallback) -> CallbackList:
+    if isinstance(callback, list):
+        callback = CallbackList(callback)
+    if not isinstance(callback, BaseCallback):
+        callback = ConvertCallback(callback)
+    return CallbackList([_FinalPolicyUpdate(), callback])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN
-from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
@@ -215,6 +215,25 @@ def test_same_seed_same_run():
     a = StaQ("MlpPolicy", "CartPole-v1", seed=3, **FAST).learn(400)
     b = StaQ("MlpPolicy", "CartPole-v1", seed=3, **FAST).learn(400)
     assert_same_params(params(a), params(b))
+
+
+def test_a_budget_ending_an_iteration_updates_the_policy_before_the_callbacks_see_the_end(tmp_path):
+    """Updates at 150, 250, 350 and 450: the last one is in the model a callback saves at training end."""
+
+    class SaveAtEnd(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_training_end(self) -> None:
+            self.updates = self.model._n_policy_updates
+            self.model.save(tmp_path / "at_end")
+
+    for callback_form in (lambda c: c, lambda c: [c]):
+        at_end = SaveAtEnd()
+        model = StaQ("MlpPolicy", "CartPole-v1", seed=0, **FAST).learn(450, callback=callback_form(at_end))
+        assert at_end.updates == model._n_policy_updates == 4 and len(model.actor) == 4
+        saved = StaQ.load(tmp_path / "at_end")
+        assert_same_params(params(saved), params(model))
 
 
 def test_vec_env_with_four_envs_trains():
