@@ -5,10 +5,10 @@
 Per run: the final return, the first evaluation at or above the threshold (CartPole-v1 475, Acrobot-v1 -100),
 the mean and the oscillation over the second half (evaluations after 75K steps), the worst return there, and
 the critic's logged ``train/q_max`` (median per window of environment steps; scaled rewards, c = 10; shown as
-``median / bound``) against
-``1000 + 100 tau_bar``, the largest soft value any policy can have on these envs at scaled entropy
-``tau_bar`` (1,040 once ``tau_bar`` = 0.4; 1,200 at 2.0; ``(c + tau log n) / (1 - gamma)`` with
-``tau = tau_bar / log n``). Then, on the final returns normalised as in the reports' ``aggregate.md``,
+``median / bound``) against ``(c r_max + tau_bar) / (1 - gamma)``, the largest soft value any policy can have at
+scaled entropy ``tau_bar`` (``tau log n = tau_bar``, gamma 0.99): on CartPole-v1 (``r_max`` = 1) ``1000 + 100
+tau_bar`` (1,040 once ``tau_bar`` = 0.4; 1,200 at 2.0), on Acrobot-v1 (-1 a step, 0 at the goal: ``r_max`` = 0)
+``100 tau_bar`` (40 to 200). Then, on the final returns normalised as in the reports' ``aggregate.md``,
 rliable's probability that a paper-configuration run scores above a preset run, per env and over both.
 Only the envs and seeds both blocks hold are compared.
 """
@@ -38,10 +38,13 @@ def runs(block: Path) -> dict[tuple[str, int], report.RunRecord]:
     return {(r.job.env, r.job.seed): r for r in records if r.job.label == "staq" and r.job.env in THRESHOLDS}
 
 
+REWARD_MAX = {"CartPole-v1": 1.0, "Acrobot-v1": 0.0}  # the largest reward of a step
+
+
 def bound(record: report.RunRecord, step: int) -> float:
-    """``1000 + 100 tau_bar`` at ``step`` (the entropy schedule of ``hyperparams/staq.yml``, 2.0 -> 0.4)."""
+    """``100 (10 r_max + tau_bar)`` at ``step`` (the entropy schedule of ``hyperparams/staq.yml``, 2.0 -> 0.4)."""
     decay = float(dict(record.job.hyperparams).get("ent_decay_steps", 500_000))
-    return 1000.0 + 100.0 * max(0.4, 2.0 - 1.6 * step / decay)
+    return 100.0 * (10.0 * REWARD_MAX[record.job.env] + max(0.4, 2.0 - 1.6 * step / decay))
 
 
 def q_max_medians(record: report.RunRecord) -> list[str]:
