@@ -26,7 +26,8 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
    (MinAtarCNN on 10x10x4) and NatureCNNs (4x84x84, ~2 GB): stack bytes / raw bytes, acting forward
    (batch 1 and 8) / the time to read the stack's bytes, and ``learn()`` steps/s of StaQ CnnPolicy
    M = 300 / SB3 DQN with the same MinAtarCNN network on MinAtar/Breakout (NatureCNN ``learn()`` is
-   not timed: on a CPU a step of 300 NatureCNNs takes seconds).
+   not timed: on a CPU a step of 300 NatureCNNs takes seconds); ``--only conv-learn``: those ``learn()``
+   rows alone.
 
 Timings are medians of repeats interleaved between the compared programs, so that a noisy machine
 slows both. Nothing here is a unit test: read the ratios, not the seconds.
@@ -834,8 +835,11 @@ def machine_description(device: th.device, threads: int) -> str:
     )
 
 
-SECTIONS = ("acting", "kernel", "update", "learn", "threads", "overlap", "auto", "checks", "memory", "gpu", "conv")
-"""What ``--only`` can name; every section but ``conv`` (NatureCNN stacks of ~2 GB) runs by default."""
+SECTIONS = (
+    "acting", "kernel", "update", "learn", "threads", "overlap", "auto", "checks", "memory", "gpu", "conv", "conv-learn"
+)  # fmt: skip
+"""What ``--only`` can name; every section but ``conv`` and ``conv-learn`` (CNN stacks, NatureCNNs of ~2 GB) runs by
+default."""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -858,7 +862,7 @@ def main(argv: list[str] | None = None) -> None:
     warnings.filterwarnings("ignore", message=".*DiscreteHopper-v4 is out of date", category=DeprecationWarning)
     device = get_device(args.device)  # SB3's: "auto" is CUDA when available
     repeats, steps, rounds = (5, 300, 1) if args.quick else (20, 1500, 3)
-    sections = set(args.only or [name for name in SECTIONS if name != "conv"])
+    sections = set(args.only or [name for name in SECTIONS if not name.startswith("conv")])
     results: list[Result] = []
     header = f"StaQ throughput targets on {machine_description(device, args.threads)}"
     print(header, flush=True)
@@ -881,7 +885,8 @@ def main(argv: list[str] | None = None) -> None:
         (
             "conv",
             lambda: conv_acting(device, repeats, ("minatar", "nature")) + conv_learn_throughput(device, steps, rounds),
-        )
+        ),
+        ("conv-learn", lambda: conv_learn_throughput(device, steps, rounds)),
     ]
     for name, fn in steps_run:
         if name not in sections:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 import itertools
 import numbers
+import threading
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -72,8 +73,58 @@ def _slot_key(name: str) -> str:
     return "slot__" + name.replace(".", "__")
 
 
-def _as_float32(t: th.Tensor) -> th.Tensor:
-    return t.float() if t.is_floating_point() and t.dtype != th.float32 else t
+HALF_PASS_BYTES = 1 << 22
+"""The torch paths evaluate a half-precision stack in passes of slots whose float32 copies hold at most this many
+bytes (at least one slot), converted into one reused buffer per thread (:class:`Float32Scratch`): a fresh float32
+copy of a whole stack at every step (160 MB for MinAtar CNNs, M = 300) cost more in page faults than the
+product itself and made a float16 stack 3x slower than a float32 one. A float32 stack is not copied."""
+
+
+class Float32Scratch:
+    """Float32 copies of half-precision weights, written pass after pass into one buffer per thread (the acting
+    worker and the main thread may evaluate a stack at once), grown to the largest pass and then reused. A copy
+    of the object (``copy.deepcopy``, ``pickle``) starts empty."""
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+
+    def __reduce__(self) -> tuple[type, tuple[()]]:
+        return (type(self), ())
+
+    def float32(self, tensors: Stored) -> Stored:
+        """``tensors`` with every floating-point one not in float32 replaced by a float32 copy in the buffer
+        (valid until this thread's next call)."""
+        convert = [k for k, t in tensors.items() if t.is_floating_point() and t.dtype != th.float32]
+        if not convert:
+            return tensors
+        first = tensors[convert[0]]
+        size = sum(tensors[k].numel() for k in convert)
+        buffer = getattr(self._local, "buffer", None)
+        if buffer is None or buffer.numel() < size or buffer.device != first.device:
+            buffer = self._local.buffer = th.empty(size, dtype=th.float32, device=first.device)
+        out, offset = dict(tensors), 0
+        for k in convert:
+            t = tensors[k]
+            out[k] = buffer[offset : offset + t.numel()].view(t.shape).copy_(t)
+            offset += t.numel()
+        return out
+
+
+def _slots_per_pass(stored: Stored, n_slots: int, limit: int) -> int:
+    """Slots per pass: at most ``limit``, and for a half-precision storage at most :data:`HALF_PASS_BYTES` of
+    float32 copies of its weights."""
+    half = [t for t in stored.values() if t.is_floating_point() and t.dtype != th.float32]
+    if half:
+        limit = min(limit, max(1, HALF_PASS_BYTES // (4 * sum(t[0].numel() for t in half))))
+    return max(1, min(n_slots, limit))
+
+
+def _in_passes(run: Callable[[Stored], th.Tensor], stored: Stored, per_pass: int) -> th.Tensor:
+    """``run`` on consecutive slot ranges of ``stored`` of ``per_pass`` slots each, concatenated over the slots."""
+    n_slots = next(iter(stored.values())).shape[0]
+    if per_pass >= n_slots:
+        return run(stored)
+    return th.cat([run({k: v[lo : lo + per_pass] for k, v in stored.items()}) for lo in range(0, n_slots, per_pass)])
 
 
 # -- evaluators: (stored tensors, x) -> (n_slots, batch, n_actions) ------------------------------------------
@@ -98,6 +149,7 @@ class MLPEvaluator:
         self.layers = layers  # (weight name, bias name), input to output
         self.activations = activations  # between layers: len(layers) - 1
         self.relu = all(type(a) is nn.ReLU for a in activations)
+        self.scratch = Float32Scratch()
 
     @classmethod
     def of(cls, template: nn.Module) -> MLPEvaluator | None:
@@ -119,14 +171,24 @@ class MLPEvaluator:
         native = 0 < h.shape[0] <= self.small_batch and kernels.supports(h, *(w for w, _ in layers))
         if native and self.relu:
             return kernels.stack_mlp(h, layers, relu=True)
-        if not native:
-            layers = [(_as_float32(w), _as_float32(b)) for w, b in layers]
+        if native:
+            return self._layers(h, layers, kernels.stack_linear)
+        mlp = {name: stored[name] for pair in self.layers for name in pair}
+        n_slots = layers[0][0].shape[0]
+
+        def run(part: Stored) -> th.Tensor:
+            part = self.scratch.float32(part)
+            converted = [(part[w], part[b]) for w, b in self.layers]
+            return self._layers(h, converted, lambda h, w, b: th.baddbmm(b.unsqueeze(1), h, w))
+
+        return _in_passes(run, mlp, _slots_per_pass(mlp, n_slots, n_slots))
+
+    def _layers(self, h: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]], linear: Callable) -> th.Tensor:
         h = h.unsqueeze(0)  # (1, batch, in): broadcast over the slots
         for i, (w, b) in enumerate(layers):
             if i > 0:
                 h = self.activations[i - 1](h)
-            h = h.expand(w.shape[0], -1, -1)
-            h = kernels.stack_linear(h, w, b) if native else th.baddbmm(b.unsqueeze(1), h, w)
+            h = linear(h.expand(w.shape[0], -1, -1), w, b)
         return h
 
 
@@ -168,6 +230,7 @@ class ConvMLPEvaluator:
         self, channels_last: bool, convs: tuple[_Layer, ...], linears: tuple[_Layer, ...], chunk_size: int = 8192
     ) -> None:
         self.channels_last, self.convs, self.linears, self.chunk_size = channels_last, convs, linears, chunk_size
+        self.scratch = Float32Scratch()
 
     @classmethod
     def of(cls, template: nn.Module, chunk_size: int = 8192) -> ConvMLPEvaluator | None:
@@ -202,17 +265,14 @@ class ConvMLPEvaluator:
     def __call__(self, stored: Stored, x: StackInput) -> th.Tensor:
         assert isinstance(x, th.Tensor), "a conv stack takes a tensor of images"
         n_slots = next(iter(stored.values())).shape[0]
-        per_pass = max(1, self.chunk_size // max(1, x.shape[0]))
-        out = [
-            self._run({k: v[lo : lo + per_pass] for k, v in stored.items()}, x) for lo in range(0, n_slots, per_pass)
-        ]
-        return out[0] if len(out) == 1 else th.cat(out)
+        per_pass = _slots_per_pass(stored, n_slots, self.chunk_size // max(1, x.shape[0]))
+        return _in_passes(lambda part: self._run(self.scratch.float32(part), x), stored, per_pass)
 
     def _run(self, stored: Stored, x: th.Tensor) -> th.Tensor:
         h = x.permute(0, 3, 1, 2) if self.channels_last else x  # (batch, C, H, W)
         batch = h.shape[0]
         for i, conv in enumerate(self.convs):
-            w, b = _as_float32(stored[conv.weight]), _as_float32(stored[conv.bias])  # (n, C_out, C_in, kh, kw)
+            w, b = stored[conv.weight], stored[conv.bias]  # (n, C_out, C_in, kh, kw)
             n, c_out, c_in, kh, kw = w.shape
             if i > 0:  # a different input per slot: one group per slot
                 h = F.conv2d(h, w.reshape(n * c_out, c_in, kh, kw), b.reshape(-1), conv.stride, conv.padding, groups=n)
@@ -228,7 +288,7 @@ class ConvMLPEvaluator:
             h = _activate(h, conv.activation)
         h = h.reshape(batch, n, -1).transpose(0, 1)  # (n, batch, C H W): each slot's flattened output
         for layer in self.linears:
-            w, b = _as_float32(stored[layer.weight]), _as_float32(stored[layer.bias])  # (n, in, out), (n, out)
+            w, b = stored[layer.weight], stored[layer.bias]  # (n, in, out), (n, out)
             h = _activate(th.baddbmm(b.unsqueeze(1), h, w), layer.activation)
         return h
 
@@ -240,6 +300,7 @@ class VmapEvaluator:
 
     def __init__(self, template: nn.Module, transposed: frozenset[str], n_params: int, chunk_size: int = 8192) -> None:
         self.template, self.transposed, self.n_params, self.chunk_size = template, transposed, n_params, chunk_size
+        self.scratch = Float32Scratch()
 
     def _network(self, params: dict[str, th.Tensor], buffers: dict[str, th.Tensor], x: StackInput) -> th.Tensor:
         return functional_call(self.template, (params, buffers), (x,))
@@ -247,17 +308,17 @@ class VmapEvaluator:
     def __call__(self, stored: Stored, x: StackInput) -> th.Tensor:
         names = list(stored)  # parameters first, then buffers (the storage's order)
         n_slots = stored[names[0]].shape[0]
-        per_pass = max(1, self.chunk_size // max(1, batch_size_of(x)))
-        out = []
-        for lo in range(0, n_slots, per_pass):
-            views = {}
+
+        def run(part: Stored) -> th.Tensor:
+            part, views = self.scratch.float32(part), {}
             for name in names:
-                t = _as_float32(stored[name][lo : lo + per_pass])
+                t = part[name]
                 views[name] = t.transpose(1, 2) if name in self.transposed else t  # the template's own shape
             params = {k: views[k] for k in names[: self.n_params]}
             buffers = {k: views[k] for k in names[self.n_params :]}
-            out.append(vmap(self._network, in_dims=(0, 0, None))(params, buffers, x))
-        return out[0] if len(out) == 1 else th.cat(out)
+            return vmap(self._network, in_dims=(0, 0, None))(params, buffers, x)
+
+        return _in_passes(run, stored, _slots_per_pass(stored, n_slots, self.chunk_size // max(1, batch_size_of(x))))
 
 
 class LoopEvaluator(VmapEvaluator):
@@ -268,9 +329,9 @@ class LoopEvaluator(VmapEvaluator):
         names = list(stored)
         out = []
         for j in range(stored[names[0]].shape[0]):
-            views = {}
+            part, views = self.scratch.float32({name: stored[name][j] for name in names}), {}
             for name in names:
-                t = _as_float32(stored[name][j])
+                t = part[name]
                 views[name] = t.T if name in self.transposed else t
             params = {k: views[k] for k in names[: self.n_params]}
             buffers = {k: views[k] for k in names[self.n_params :]}

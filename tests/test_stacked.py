@@ -5,6 +5,7 @@ so that they hold on any CPU; :func:`test_the_rounding_bound_catches_a_real_erro
 """
 
 import copy
+import threading
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from rounding import assert_within, forward_bound, stack_reference
 from templates import TEMPLATES, MLPNet, mlp_net, mlp_stack, randomize
 from torch import nn
 
+from staq_sb3 import stacked
 from staq_sb3.epmd import apply_to_weights, mirror_descent_coefficients, policy_update
 from staq_sb3.policies import PreprocessedQNet, StaQPolicy
 from staq_sb3.stacked import LAYOUT_VERSION, ConvMLPEvaluator, QStack, TwinTargets
@@ -500,6 +502,49 @@ def test_a_half_stack_stores_the_critic_rounded_once_and_evaluates_in_float32(te
         with th.no_grad():
             assert half(x).dtype == th.float32
             assert_within(half(x), xi_ref, xi_bound, f"{dtype}, {evaluator}")
+
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
+def test_the_torch_paths_convert_a_half_stack_pass_by_pass_into_one_buffer_per_thread(template, dtype, monkeypatch):
+    """A batch above the native kernel's takes the torch paths: one slot per pass or all in one, the same
+    logits (the rounded networks' to float32 rounding); the conversions reuse one buffer of one pass's size
+    per thread; a float32 stack is never copied; a copy of the stack starts with no buffer."""
+    policy = template.make_policy(memory_size=4)
+    half = QStack(template_of(policy), 3, capacity=4, dtype=dtype)
+    pushed_critics(policy, 4, stack=half)
+    x = policy.preprocess(template.sample_obs(policy, 20))
+    _, xi_ref, _, xi_bound = stack_reference(half, template_of(policy), x)
+    slot_floats = sum(
+        t[0].numel() for k, t in half.state_dict().items() if k.startswith("slot__") and t.is_floating_point()
+    )
+    for name in half.available_evaluators:
+        half.use(name)
+        scratch = half._evaluators[name].scratch
+        with th.no_grad():
+            monkeypatch.setattr(stacked, "HALF_PASS_BYTES", 1)  # one slot per pass
+            one_by_one = half(x)
+            buffer = scratch._local.buffer
+            assert buffer.numel() <= slot_floats, name
+            assert th.equal(half(x), one_by_one) and scratch._local.buffer.data_ptr() == buffer.data_ptr(), name
+            monkeypatch.setattr(stacked, "HALF_PASS_BYTES", 1 << 40)  # every slot in one pass
+            at_once = half(x)
+            seen = []
+            thread = threading.Thread(target=lambda: (half(x), seen.append(scratch._local.buffer.data_ptr())))
+            thread.start()
+            thread.join()
+            assert seen and seen[0] != scratch._local.buffer.data_ptr(), name  # the worker's own buffer
+            copied = copy.deepcopy(half)
+            assert not hasattr(copied._evaluators[name].scratch._local, "buffer")
+            assert th.equal(copied(x), at_once), name
+        assert_within(one_by_one, xi_ref, xi_bound, f"{dtype}, {name}, one slot per pass")
+        assert_within(at_once, xi_ref, xi_bound, f"{dtype}, {name}, one pass")
+    full = QStack(template_of(policy), 3, capacity=4)
+    pushed_critics(policy, 2, stack=full)
+    for name in full.available_evaluators:
+        full.use(name)
+        with th.no_grad():
+            full(x)
+        assert not hasattr(full._evaluators[name].scratch._local, "buffer"), name
 
 
 def test_half_stack_bytes_are_half_of_float32():
