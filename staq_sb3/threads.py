@@ -143,7 +143,8 @@ class OverlapTuner:
     network, and again each time the stack has grown ``growth`` times (1, 4, 16, 64, 256 networks, and full),
     ``window`` environment steps are timed with the worker and without it, alternately, twice each
     (with, without, with, without: drifts cancel); the worker is kept if its steps took at most ``1 - margin``
-    of the others'. Off is the default and wins ties. Results do not depend on the choice (overlap changes
+    of the others' on average *and* each window with it was faster than each window without it (a gain
+    smaller than the windows' own noise is no gain). Off is the default and wins ties. Results do not depend on the choice (overlap changes
     when things run, never what they compute), so switching is safe at any step. A window that contains a
     policy update (:meth:`interrupt`) is timed again.
 
@@ -191,7 +192,7 @@ class OverlapTuner:
         self._start, self._steps = now, 0
         if not self._plan:
             on, off = statistics.mean(self._times[True]), statistics.mean(self._times[False])
-            self.enabled = on <= (1 - self.margin) * off
+            self.enabled = on <= (1 - self.margin) * off and max(self._times[True]) < min(self._times[False])
             self._decided_size = self._size
             self.decisions.append((self._size, self.enabled, on, off))
 

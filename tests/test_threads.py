@@ -140,6 +140,21 @@ def test_the_tuner_keeps_the_worker_only_where_it_is_faster(on, off, expected) -
     assert tuner.mode() == expected and not tuner.measuring
 
 
+def test_the_tuner_keeps_the_worker_only_if_every_window_with_it_was_faster() -> None:
+    """Windows with the worker 0.80 and 1.00 s a step, without 0.95 and 1.05: on average 10% faster, but one
+    window with it was slower than one without (noise as large as the gain): off."""
+    from staq_sb3.threads import OverlapTuner
+
+    for costs, expected in (([0.80, 0.95, 1.00, 1.05], False), ([0.80, 0.95, 0.90, 1.05], True)):
+        tuner = OverlapTuner()
+        clock = FakeClock(tuner, {})
+        tuner._clock = clock
+        for i, cost in enumerate(costs):  # the windows' order: with, without, with, without
+            clock.cost = {True: cost, False: cost}
+            clock.run(tuner.window + (1 if i == 0 else 0), stack_size=1)  # the first step starts the timing
+        assert [d[1] for d in tuner.decisions] == [expected], costs
+
+
 def test_the_tuner_decides_again_as_the_stack_grows_and_once_full() -> None:
     from staq_sb3.threads import OverlapTuner
 
