@@ -30,7 +30,8 @@ Hopper-sized networks (obs 11, 7 actions, 256x256 ReLU) and M = 300 unless state
    rows alone.
 
 Timings are medians of repeats interleaved between the compared programs, so that a noisy machine
-slows both. Nothing here is a unit test: read the ratios, not the seconds.
+slows both; the ``learn()`` rates run the programs in order and then in reverse in every round, so that a
+machine that drifts favours none of them. Nothing here is a unit test: read the ratios, not the seconds.
 """
 
 from __future__ import annotations
@@ -101,11 +102,15 @@ def median_time(fn: Callable[[], Any], repeats: int, sync: Callable[[], None] = 
 
 
 def interleaved(fns: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
-    """Run each measurement ``rounds`` times in turn; the median per name."""
+    """``rounds`` rounds of rates (work per second), each running every measurement in the given order and then
+    in the reverse order, its rate per name that of the two runs' total time (a machine that drifts steadily,
+    faster or slower, would otherwise favour the first of every round); the median over rounds per name."""
     samples: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
-        for name, fn in fns.items():
-            samples[name].append(fn())
+        forward = {name: fn() for name, fn in fns.items()}
+        backward = {name: fns[name]() for name in reversed(fns)}
+        for name in fns:
+            samples[name].append(2.0 / (1.0 / forward[name] + 1.0 / backward[name]))
     return {name: statistics.median(values) for name, values in samples.items()}
 
 

@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 
+import pytest
 import torch as th
 
 from benchmark import throughput, timing
@@ -63,3 +64,21 @@ def test_conv_throughput_rows_report_ratios() -> None:
     ]
     assert rows[0].met and rows[1].met and all(r.measured > 0 and r.met in (True, False) for r in rows)
     assert all("vmap of functional_call" in r.detail for r in rows[2:])  # both paths, side by side
+
+
+def test_interleaved_rounds_run_forward_then_backward_so_a_steady_drift_favours_no_one() -> None:
+    """A machine that slows down steadily through the run: each call takes one unit longer than the one before.
+    Each round runs a, b, c, then c, b, a: three identical programs get the same time."""
+    calls: list[str] = []
+
+    def program(name: str):
+        def run() -> float:
+            calls.append(name)
+            return 1.0 / len(calls)  # seconds per step grow by one unit a call: the rate is 1 / time
+
+        return run
+
+    rates = throughput.interleaved({n: program(n) for n in "abc"}, rounds=2)
+    assert calls == list("abccba") * 2
+    expected = (2 / 7 + 2 / 19) / 2  # rounds of 1+6, 2+5, 3+4 units, then 7+12, 8+11, 9+10: the median of the two
+    assert rates == pytest.approx({"a": expected, "b": expected, "c": expected}, rel=1e-12)
