@@ -91,6 +91,14 @@ class Float32Scratch:
     def __reduce__(self) -> tuple[type, tuple[()]]:
         return (type(self), ())
 
+    def detached(self, t: th.Tensor) -> th.Tensor:
+        """``t``, copied if it is a view of this thread's buffer (a network whose output is one of its weights),
+        which the next pass overwrites."""
+        buffer = getattr(self._local, "buffer", None)
+        if buffer is not None and t.untyped_storage().data_ptr() == buffer.untyped_storage().data_ptr():
+            return t.clone()
+        return t
+
     def float32(self, tensors: Stored) -> Stored:
         """``tensors`` with every floating-point one not in float32 replaced by a float32 copy in the buffer
         (valid until this thread's next call)."""
@@ -316,7 +324,7 @@ class VmapEvaluator:
                 views[name] = t.transpose(1, 2) if name in self.transposed else t  # the template's own shape
             params = {k: views[k] for k in names[: self.n_params]}
             buffers = {k: views[k] for k in names[self.n_params :]}
-            return vmap(self._network, in_dims=(0, 0, None))(params, buffers, x)
+            return self.scratch.detached(vmap(self._network, in_dims=(0, 0, None))(params, buffers, x))
 
         return _in_passes(run, stored, _slots_per_pass(stored, n_slots, self.chunk_size // max(1, batch_size_of(x))))
 
@@ -335,7 +343,7 @@ class LoopEvaluator(VmapEvaluator):
                 views[name] = t.T if name in self.transposed else t
             params = {k: views[k] for k in names[: self.n_params]}
             buffers = {k: views[k] for k in names[self.n_params :]}
-            out.append(self._network(params, buffers, x))
+            out.append(self.scratch.detached(self._network(params, buffers, x)))
         return th.stack(out)
 
 

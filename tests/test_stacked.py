@@ -547,6 +547,34 @@ def test_the_torch_paths_convert_a_half_stack_pass_by_pass_into_one_buffer_per_t
         assert not hasattr(full._evaluators[name].scratch._local, "buffer"), name
 
 
+class _WeightOut(nn.Module):
+    """A network whose output is one of its own weights, broadcast over the batch."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.b = nn.Parameter(th.zeros(2))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.b.expand(x.shape[0], 2)
+
+
+@pytest.mark.parametrize("evaluator", ["vmap", "loop"])
+def test_a_half_stack_whose_network_returns_a_weight_keeps_every_slot_output(evaluator, monkeypatch):
+    """An output that is a view of the float32 scratch buffer is copied before the next pass overwrites it."""
+    half = QStack(_WeightOut(), 2, capacity=3, dtype="float16")
+    net = _WeightOut()
+    for i in range(3):
+        with th.no_grad():
+            net.b.copy_(th.tensor([float(i), 10.0 + i]))
+        half.push(net)
+    half.use(evaluator)
+    monkeypatch.setattr(stacked, "HALF_PASS_BYTES", 1)  # one slot per pass
+    with th.no_grad():
+        q = half.q_values(th.randn(1, 3))
+    expected = th.tensor([[0.0, 10.0], [1.0, 11.0], [2.0, 12.0]])  # oldest to newest
+    assert th.equal(q.reshape(3, 2), expected), q
+
+
 def test_half_stack_bytes_are_half_of_float32():
     policy = TEMPLATES["cnn"].make_policy(memory_size=4)
     full = sum(t.numel() * t.element_size() for t in policy.actor.buffers())
