@@ -27,16 +27,7 @@ from staq_sb3.guards import (
 )
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack, TwinTargets
-from staq_sb3.threads import (
-    ActingPipeline,
-    MainThreads,
-    OverlapTuner,
-    deferred_interrupts,
-    overlap_enabled,
-    overlap_possible,
-    stack_observations,
-    threads_beside_worker,
-)
+from staq_sb3.threads import WorkerScheduling, deferred_interrupts, overlap_enabled, stack_observations
 from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
@@ -75,7 +66,7 @@ class _CriticLog:
         self.__init__()  # type: ignore[misc]
 
 
-class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
+class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
     """StaQ (finite-memory entropy-regularised Policy Mirror Descent with a stack of Q-networks).
 
     The policy is ``pi_k = softmax(xi_k)`` with ``xi_k = sum_j w_j Q_j`` over the last ``M`` critics
@@ -239,10 +230,7 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         self._iteration_start = 0
         self._next_policy_update = learning_starts + policy_update_interval
         self._cache_statistics: ObservationStatistics = None  # what the cached logits were computed under
-        self._acting = ActingPipeline()  # the worker thread and what it computes (not saved)
-        self._tuner = OverlapTuner()  # the worker's auto setting (not saved)
-        self._last_decision: tuple[int, bool, float, float] | None = None
-        self._main_threads: MainThreads | None = None
+        self._new_worker_state()  # the acting pipeline, its worker thread and its auto setting (not saved)
         self._critic_log = _CriticLog()  # since the last log dump (not saved)
         if _init_setup_model:
             self._setup_model()
@@ -506,56 +494,22 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStaQ:
-        # The worker thread and the main thread's intra-op threads share the cores (staq_sb3.threads)
-        try:
-            with threads_beside_worker(self._worker_in_use()) as self._main_threads:
-                super().learn(
-                    total_timesteps=total_timesteps,
-                    callback=_with_final_update(callback),
-                    log_interval=log_interval,
-                    tb_log_name=tb_log_name,
-                    reset_num_timesteps=reset_num_timesteps,
-                    progress_bar=progress_bar,
-                )
-        finally:
-            self._acting.join()
-            self._main_threads = None
-        return self
-
-    def _worker_in_use(self) -> bool:
-        return overlap_enabled(self.overlap_acting, self.device, self._tuner) or overlap_enabled(
-            self.overlap_targets, self.device, self._tuner
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
         )
 
-    def _on_step(self) -> None:
-        """After every environment step: the worker thread's auto setting is timed and decided (OverlapTuner)."""
-        auto = None in (self.overlap_acting, self.overlap_targets) and overlap_possible(self.device)
-        if not auto:
-            return
-        before = self._worker_in_use()
-        learning = self.num_timesteps > self.learning_starts
-        self._tuner.step(len(self.actor) if learning else 0, self.actor.capacity)
-        if self._tuner.decisions and self._tuner.decisions[-1] is not self._last_decision:
-            self._last_decision = self._tuner.decisions[-1]
-            size, on, t_on, t_off = self._last_decision
-            self.logger.record("train/overlap", int(on))
-            if self.verbose >= 1:
-                print(
-                    f"StaQ: worker thread {'on' if on else 'off'} for a stack of {size} "
-                    f"({t_on * 1e3:.2f} ms a step with it, {t_off * 1e3:.2f} ms without)"
-                )
-        if self._main_threads is not None and self._worker_in_use() != before:
-            self._main_threads.beside_worker(self._worker_in_use())
-
-    def __getstate__(self) -> dict[str, Any]:
-        # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the pipeline copies as a new one
-        self._acting.join()
-        return self.__dict__.copy()
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        # the final policy update comes before the user's callbacks see the end of training
+        return super()._init_callback(_with_final_update(callback), progress_bar)
 
     # -- saving ------------------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
-        excluded = ["actor", "q_net", "twin_targets", "_acting", "_critic_log", "_cache_statistics", "_tuner"]
-        excluded += ["_last_decision", "_main_threads"]
+        excluded = ["actor", "q_net", "twin_targets", "_critic_log", "_cache_statistics"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -565,9 +519,8 @@ class StaQ(CacheUpkeep, DataGuards, OffPolicyAlgorithm):
     def load(cls: type[SelfStaQ], path: str | pathlib.Path | Any, env: GymEnv | None = None, **kwargs: Any) -> SelfStaQ:  # type: ignore[override]
         """SB3's ``load`` (:meth:`DataGuards.load <staq_sb3.guards.DataGuards.load>`: the file and every keyword
         override checked first); the loaded model's replay cache is rebuilt at its next ``learn()`` if needed."""
-        model = super().load(path, env=env, **kwargs)
-        model._acting, model._critic_log, model._cache_statistics = ActingPipeline(), _CriticLog(), None
-        model._tuner, model._last_decision, model._main_threads = OverlapTuner(), None, None
+        model = super().load(path, env=env, **kwargs)  # with a new acting pipeline (WorkerScheduling)
+        model._critic_log, model._cache_statistics = _CriticLog(), None
         return model
 
 

@@ -21,7 +21,8 @@ on one worker thread while the main thread takes the critic's gradient step (``o
 :class:`Worker` is that thread: :func:`worker_initializer` makes it single-threaded, and
 :func:`threads_beside_worker` caps the main thread at the cores the worker leaves free while it runs.
 :func:`overlap_enabled` says whether StaQ uses it: as set, or, by default (``None``), as an
-:class:`OverlapTuner` measures it to be worth it on the machine at hand.
+:class:`OverlapTuner` measures it to be worth it on the machine at hand; :class:`WorkerScheduling` (a mixin of
+StaQ) applies that during ``learn()``, so that the algorithm itself holds no scheduling.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ __all__ = [
     "MainThreads",
     "OverlapTuner",
     "Worker",
+    "WorkerScheduling",
     "available_cores",
     "deferred_interrupts",
     "main_thread_count",
@@ -388,3 +390,77 @@ class ActingPipeline:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__()  # type: ignore[misc]
+
+
+class WorkerScheduling:
+    """Mixin of :class:`~staq_sb3.staq.StaQ`: the acting pipeline (``_acting``) and when its worker thread runs.
+
+    During ``learn()`` the main thread's intra-op threads leave the worker its core while it is in use
+    (:func:`threads_beside_worker`); with ``overlap_acting`` or ``overlap_targets`` left at ``None`` the worker's
+    use is timed and decided after every environment step (:class:`OverlapTuner`, logged as ``train/overlap``).
+    None of this state is saved: a loaded or copied model starts its own (idle) pipeline and tuner.
+    """
+
+    # set by StaQ and SB3
+    overlap_acting: bool | None
+    overlap_targets: bool | None
+    device: th.device
+    actor: Any
+    logger: Any
+    verbose: int
+    num_timesteps: int
+    learning_starts: int
+    _UNSAVED = ("_acting", "_tuner", "_last_decision", "_main_threads")
+
+    def _new_worker_state(self) -> None:
+        self._acting = ActingPipeline()  # the worker thread and what it computes
+        self._tuner = OverlapTuner()  # the worker's auto setting
+        self._last_decision: tuple[int, bool, float, float] | None = None
+        self._main_threads: MainThreads | None = None
+
+    def _worker_in_use(self) -> bool:
+        return overlap_enabled(self.overlap_acting, self.device, self._tuner) or overlap_enabled(
+            self.overlap_targets, self.device, self._tuner
+        )
+
+    def learn(self, *args: Any, **kwargs: Any) -> Any:
+        try:
+            with threads_beside_worker(self._worker_in_use()) as self._main_threads:
+                return super().learn(*args, **kwargs)  # type: ignore[misc]
+        finally:
+            self._acting.join()
+            self._main_threads = None
+
+    def _on_step(self) -> None:
+        """After every environment step: the worker's auto setting is timed and decided."""
+        super()._on_step()  # type: ignore[misc]
+        if None not in (self.overlap_acting, self.overlap_targets) or not overlap_possible(self.device):
+            return
+        before = self._worker_in_use()
+        learning = self.num_timesteps > self.learning_starts
+        self._tuner.step(len(self.actor) if learning else 0, self.actor.capacity)
+        if self._tuner.decisions and self._tuner.decisions[-1] is not self._last_decision:
+            self._last_decision = self._tuner.decisions[-1]
+            size, on, t_on, t_off = self._last_decision
+            self.logger.record("train/overlap", int(on))
+            if self.verbose >= 1:
+                print(
+                    f"StaQ: worker thread {'on' if on else 'off'} for a stack of {size} "
+                    f"({t_on * 1e3:.2f} ms a step with it, {t_off * 1e3:.2f} ms without)"
+                )
+        if self._main_threads is not None and self._worker_in_use() != before:
+            self._main_threads.beside_worker(self._worker_in_use())
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the pipeline copies as a new one
+        self._acting.join()
+        return self.__dict__.copy()
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), *self._UNSAVED]  # type: ignore[misc]
+
+    @classmethod
+    def load(cls, path: Any, env: Any = None, **kwargs: Any) -> Any:
+        model = super().load(path, env=env, **kwargs)  # type: ignore[misc]
+        model._new_worker_state()
+        return model
