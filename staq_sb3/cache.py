@@ -2,7 +2,7 @@
 
 The cache (:class:`~staq_sb3.buffers.LogitsCache`) follows the stack through policy updates by the
 incremental rule. Everything else that changes the stack or the observations the stack sees is handled here,
-in :class:`CacheUpkeep`, a mixin of :class:`~staq_sb3.staq.StaQ` (first in its bases):
+in :class:`CacheUpkeep`, a mixin of :class:`~staq_sb3.staq.StaQ` (before SB3's ``OffPolicyAlgorithm`` in its bases):
 
 - **parameters loaded** into a model that has data (``set_parameters``, all or nothing) and **a replay buffer
   loaded** whose logits belong to another stack (``load_replay_buffer``, told by a stamp saved with the buffer):

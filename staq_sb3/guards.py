@@ -1,6 +1,6 @@
 """What reaches a model from outside is checked where it enters: environment steps, ``predict`` inputs, replay buffers.
 
-:class:`DataGuards` is a mixin of SB3 off-policy algorithms (StaQ and MDQN put it first in their bases):
+:class:`DataGuards` is a mixin of SB3 off-policy algorithms (StaQ and MDQN put it before the SB3 class in their bases):
 
 - a NaN or inf reward, observation or final observation (``infos[i]["terminal_observation"]``) from the
   environment raises a ``ValueError`` naming it, the env index and the step, *before* the step is stored
@@ -170,7 +170,7 @@ def check_observation(observation: Any) -> None:
 
 
 class DataGuards:
-    """Mixin of an SB3 ``OffPolicyAlgorithm`` (first in the bases): see the module docstring."""
+    """Mixin of an SB3 ``OffPolicyAlgorithm`` (before it in the bases): see the module docstring."""
 
     _replay_buffer_base: type[ReplayBuffer] = ReplayBuffer
     """What ``load_replay_buffer`` requires when the model has no ``replay_buffer_class`` yet."""

@@ -398,7 +398,8 @@ class WorkerScheduling:
     During ``learn()`` the main thread's intra-op threads leave the worker its core while it is in use
     (:func:`threads_beside_worker`); with ``overlap_acting`` or ``overlap_targets`` left at ``None`` the worker's
     use is timed and decided after every environment step (:class:`OverlapTuner`, logged as ``train/overlap``).
-    None of this state is saved: a loaded or copied model starts its own (idle) pipeline and tuner.
+    None of this state is saved: a loaded model starts its own idle pipeline and tuner; a copy (``copy.deepcopy``,
+    ``pickle``) starts its own idle pipeline and keeps the tuner's decisions.
     """
 
     # set by StaQ and SB3

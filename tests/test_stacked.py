@@ -559,8 +559,11 @@ class _WeightOut(nn.Module):
 
 
 @pytest.mark.parametrize("evaluator", ["vmap", "loop"])
-def test_a_half_stack_whose_network_returns_a_weight_keeps_every_slot_output(evaluator, monkeypatch):
-    """An output that is a view of the float32 scratch buffer is copied before the next pass overwrites it."""
+@pytest.mark.parametrize("pass_bytes", [1, 1 << 40], ids=["slot-per-pass", "one-pass"])
+def test_a_half_stack_whose_network_returns_a_weight_keeps_every_output(evaluator, pass_bytes, monkeypatch):
+    """An output that is a view of the float32 scratch buffer is copied before the next pass, or the next call
+    on the thread (the cache refresh keeps the evicted network's Q-values while it evaluates the staged one),
+    overwrites it."""
     half = QStack(_WeightOut(), 2, capacity=3, dtype="float16")
     net = _WeightOut()
     for i in range(3):
@@ -568,11 +571,17 @@ def test_a_half_stack_whose_network_returns_a_weight_keeps_every_slot_output(eva
             net.b.copy_(th.tensor([float(i), 10.0 + i]))
         half.push(net)
     half.use(evaluator)
-    monkeypatch.setattr(stacked, "HALF_PASS_BYTES", 1)  # one slot per pass
+    monkeypatch.setattr(stacked, "HALF_PASS_BYTES", pass_bytes)
+    x = th.randn(1, 3)
     with th.no_grad():
-        q = half.q_values(th.randn(1, 3))
+        q = half.q_values(x)
+        oldest = half.slot_q_values(0, x)
+        staged = half.staged_q_values(half.stage(net), x)
+        newest = half.slot_q_values(2, x)
     expected = th.tensor([[0.0, 10.0], [1.0, 11.0], [2.0, 12.0]])  # oldest to newest
     assert th.equal(q.reshape(3, 2), expected), q
+    assert th.equal(oldest.reshape(2), expected[0]) and th.equal(newest.reshape(2), expected[2]), (oldest, newest)
+    assert th.equal(staged.reshape(2), expected[2]), staged
 
 
 def test_half_stack_bytes_are_half_of_float32():
