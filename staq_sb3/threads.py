@@ -109,20 +109,23 @@ def threads_beside_worker(active: bool) -> Iterator[MainThreads]:
 
 @contextlib.contextmanager
 def deferred_interrupts() -> Iterator[None]:
-    """Hold back SIGINT (Ctrl-C) inside the block and deliver it at its end, to the handler that was in place
-    (Python's raises ``KeyboardInterrupt``): for a few in-place copies and assignments that must not be split.
-    Only the main thread receives signals; elsewhere the block runs as it is."""
-    if threading.current_thread() is not threading.main_thread():
+    """Hold back SIGINT (Ctrl-C) inside the block and deliver it at its end, to the handler that was in place:
+    Python's raises ``KeyboardInterrupt``, ``SIG_DFL`` ends the process as Ctrl-C would have, ``SIG_IGN`` drops
+    it. For a few in-place copies and assignments that must not be split. Only the main thread receives
+    signals; elsewhere, or where the handler was not set from Python (it cannot be put back), the block runs as
+    it is."""
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous is None:
         yield
         return
-    received: list[tuple[int, Any]] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append((signum, frame)))
+    received: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
-        if received and callable(previous):
-            previous(*received[0])
+        if received:
+            signal.raise_signal(signal.SIGINT)  # to the handler now in place, before this returns
 
 
 def overlap_possible(device: th.device) -> bool:

@@ -1,4 +1,5 @@
 import os
+import signal
 
 import pytest
 
@@ -22,3 +23,13 @@ def template(request: pytest.FixtureRequest):
     from templates import TEMPLATES
 
     return TEMPLATES[request.param]
+
+
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT handled by Python's default handler (``KeyboardInterrupt``) for the test. A shell's background job
+    (``pytest &``, ``nohup``) inherits SIGINT ignored, which Python keeps: a test that sends itself a SIGINT
+    would then see nothing arrive."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)

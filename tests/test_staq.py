@@ -486,7 +486,7 @@ def assert_cache_is_the_stack(model: StaQ) -> None:
 
 
 @pytest.mark.parametrize("failure", ["sigint", "error"])
-def test_an_interrupt_or_error_during_the_refresh_leaves_stack_and_cache_as_they_were(failure):
+def test_an_interrupt_or_error_during_the_refresh_leaves_stack_and_cache_as_they_were(failure, ctrl_c_raises):
     """A real SIGINT (Ctrl-C) between refresh chunks, or an exception: nothing of the update is applied."""
     import os
     import signal
@@ -517,7 +517,7 @@ def test_an_interrupt_or_error_during_the_refresh_leaves_stack_and_cache_as_they
     assert_cache_is_the_stack(model)
 
 
-def test_an_interrupt_during_the_commit_is_delivered_after_it():
+def test_an_interrupt_during_the_commit_is_delivered_after_it(ctrl_c_raises):
     import os
     import signal
 

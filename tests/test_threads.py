@@ -5,6 +5,7 @@ Thread settings do not reset inside a process, so each case runs in a fresh inte
 
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -203,3 +204,48 @@ def test_auto_overlap_decides_during_learn_and_changes_nothing_computed() -> Non
     a, b = auto.policy.state_dict(), off.policy.state_dict()
     assert all(th.equal(a[k], b[k]) for k in a)
     assert th.equal(auto.replay_buffer.next_logits, off.replay_buffer.next_logits)
+
+
+def test_a_deferred_interrupt_reaches_python_handlers_after_the_block(ctrl_c_raises) -> None:
+    """SIGINT inside ``deferred_interrupts`` lets the block finish, then goes to the handler that was in place
+    (Python's raises ``KeyboardInterrupt``; another is called once), which is put back."""
+    from staq_sb3.threads import deferred_interrupts
+
+    finished = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupts():
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+            finished.append(True)
+    assert finished == [True] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+    calls = []
+    handler = lambda signum, frame: calls.append(signum)  # noqa: E731
+    signal.signal(signal.SIGINT, handler)
+    with deferred_interrupts():
+        os.kill(os.getpid(), signal.SIGINT)
+        assert calls == []
+    assert calls == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is handler
+    with deferred_interrupts():
+        pass
+    assert calls == [signal.SIGINT]
+
+
+@pytest.mark.parametrize("disposition", ["SIG_DFL", "SIG_IGN"])
+def test_a_deferred_interrupt_keeps_the_default_and_the_ignored_disposition(disposition) -> None:
+    """With SIGINT at ``SIG_DFL`` the process ends by it after the block (not inside, not never); with
+    ``SIG_IGN`` it goes on."""
+    script = f"""
+import os, signal, sys
+from staq_sb3.threads import deferred_interrupts
+signal.signal(signal.SIGINT, signal.{disposition})
+with deferred_interrupts():
+    os.kill(os.getpid(), signal.SIGINT)
+    print("block finished", flush=True)
+print("after the block", signal.getsignal(signal.SIGINT) is signal.{disposition}, flush=True)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    if disposition == "SIG_DFL":
+        assert done.returncode == -signal.SIGINT and done.stdout == "block finished\n", done
+    else:
+        assert done.returncode == 0 and done.stdout == "block finished\nafter the block True\n", done
