@@ -40,6 +40,7 @@ from benchmark.launchers import (
 from benchmark.presets import PAPER_ENVS, get_preset
 
 ROOT = Path(__file__).resolve().parent.parent  # benchmark/ is importable: setup.cfg sets pytest's pythonpath
+FEW_REPS = 100  # bootstrap replications of a report whose intervals the test does not check
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 FAKE_ZOO = textwrap.dedent(
@@ -276,7 +277,7 @@ def test_jobs_record_the_commit_of_the_code_and_the_report_names_it(tmp_path: Pa
     for marker in (out / "jobs").glob(f"**/{DONE}"):
         assert json.loads(marker.read_text())["source"] == expected
         assert json.loads((marker.parent / "job.json").read_text())["source"] == expected
-    report.write_report(out)
+    report.write_report(out, reps=FEW_REPS)
     code = (out / "report" / "code.md").read_text()
     if expected["commit"] is not None:  # a git checkout (CI's clean clone is one)
         assert expected["commit"][:12] in code and "4 job(s)" in code
@@ -287,7 +288,7 @@ def test_jobs_record_the_commit_of_the_code_and_the_report_names_it(tmp_path: Pa
     del data["source"]
     marker.write_text(json.dumps(data))
     assert report.describe_source(marker) == "not recorded"
-    report.write_report(out)
+    report.write_report(out, reps=FEW_REPS)
     assert "not recorded: 1 job(s)" in (out / "report" / "code.md").read_text()
 
 
@@ -574,14 +575,14 @@ def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_
     run_dir = tmp_path / "run"
     _write_run(run_dir, "staq", "CartPole-v1", 0, [100, 200, 300], [10, 20, 30])
     target = run_dir / "report"
-    report.write_report(run_dir)
+    report.write_report(run_dir, reps=FEW_REPS)
     before = _snapshot(target)
     assert "report.md" in before and "curves/all.png" in before
     _write_run(run_dir, "trpo", "Acrobot-v1", 0, [100, 200, 300], [-500, -300, -100])
     kill_midway = (
         "import os, signal, sys; from benchmark import report; "
         "report.write_stability = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL); "
-        "report.main([sys.argv[1]])"
+        f"report.main([sys.argv[1], '--bootstrap-reps', '{FEW_REPS}'])"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     killed = subprocess.run([sys.executable, "-c", kill_midway, str(run_dir)], env=env, capture_output=True)
@@ -589,7 +590,7 @@ def test_a_killed_report_leaves_the_previous_one_complete_and_the_next_replaces_
     assert _snapshot(target) == before, "the previous report must be untouched"
     assert len(list(run_dir.glob(".report.staging-*"))) == 1  # what the killed process had written
 
-    written = report.write_report(run_dir)
+    written = report.write_report(run_dir, reps=FEW_REPS)
     assert "Acrobot-v1" in Path(written["results_md"]).read_text()
     assert (target / "curves" / "Acrobot-v1.png").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == ["jobs", "report"], "the dead process' staging is removed"
@@ -601,11 +602,11 @@ def test_without_an_atomic_swap_the_report_still_replaces_the_previous_one_whole
     monkeypatch.setattr(atomicdir, "_exchange", lambda a, b: False)  # no renameat2: two renames
     run_dir = tmp_path / "run"
     _write_run(run_dir, "staq-M1", "CartPole-v1", 0, [100, 200], [1, 2])
-    first = report.write_report(run_dir)
+    first = report.write_report(run_dir, reps=FEW_REPS)
     assert [p.name for p in first["ablation"]] == ["CartPole-v1.png"]  # type: ignore[union-attr]
     shutil.rmtree(job_dir(run_dir, Job.make("staq-M1", "CartPole-v1", 0, 200, 100, 2)))
     _write_run(run_dir, "staq", "CartPole-v1", 0, [100, 200], [3, 4])
-    report.write_report(run_dir)
+    report.write_report(run_dir, reps=FEW_REPS)
     assert "| CartPole-v1 | staq |" in (run_dir / "report" / "results.md").read_text()
     assert not (run_dir / "report" / "ablation_memory").exists(), "nothing of the previous report is left"
     assert sorted(p.name for p in run_dir.iterdir()) == ["jobs", "report"]
@@ -737,7 +738,7 @@ def test_report_on_a_hand_made_run_dir_computes_means_cis_sample_stds_and_paper_
 
 
 def test_report_oscillation_is_the_mean_absolute_change_between_evaluations(hand_made_run: Path) -> None:
-    written = report.write_report(hand_made_run)
+    written = report.write_report(hand_made_run, reps=FEW_REPS)
     per_run = report.pd.read_csv(written["oscillation_runs_csv"])
     staq = per_run[(per_run.env == "CartPole-v1") & (per_run.algo == "staq")].sort_values("seed")
     assert staq.oscillation.tolist() == pytest.approx([10.0, 20.0, 0.0])
@@ -770,7 +771,7 @@ def test_report_stability_deviation_is_centred_on_the_across_seed_mean() -> None
 
 
 def test_report_writes_curves_stability_and_memory_ablation_plots(hand_made_run: Path) -> None:
-    written = report.write_report(hand_made_run, hand_made_run / "rep", stability_mode="normalised")
+    written = report.write_report(hand_made_run, hand_made_run / "rep", stability_mode="normalised", reps=FEW_REPS)
     envs = {"CartPole-v1", "LunarLander-v3", "DiscreteHopper-v4"}
     assert {p.stem for p in written["curves"]} == envs | {"all"}
     assert {p.stem for p in written["stability"]} == envs
@@ -807,7 +808,7 @@ def test_a_damaged_evaluations_file_is_noted_and_skipped_and_the_report_is_still
     assert "trpo" not in {r.job.label for r in records} and len(records) == 10  # the other jobs are all read
     (note,) = [n for n in notes if "trpo" in n]
     assert "evaluations.npz" in note
-    written = report.write_report(hand_made_run)
+    written = report.write_report(hand_made_run, reps=FEW_REPS)
     text = Path(written["report_md"]).read_text()
     assert "trpo" in text.split("## Notes")[1] and "| CartPole-v1 | staq |" in text
 

@@ -133,8 +133,8 @@ def test_report_on_the_archive_equals_the_report_on_the_run(tmp_path: Path, fake
     for a, b in zip(original, compact, strict=True):
         np.testing.assert_array_equal(a.timesteps, b.timesteps)
         np.testing.assert_array_equal(a.returns, b.returns)
-    report.main([str(run_dir), "--out", str(tmp_path / "report-run")])
-    report.main([str(dest), "--out", str(tmp_path / "report-archive")])
+    report.main([str(run_dir), "--out", str(tmp_path / "report-run"), "--bootstrap-reps", "100"])  # no interval checked
+    report.main([str(dest), "--out", str(tmp_path / "report-archive"), "--bootstrap-reps", "100"])
     for name in ("results.csv", "oscillation.csv", "oscillation_runs.csv"):
         a = pd.read_csv(tmp_path / "report-run" / name)
         b = pd.read_csv(tmp_path / "report-archive" / name)
