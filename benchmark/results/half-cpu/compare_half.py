@@ -7,7 +7,8 @@ order and act alike until a stored network's rounding changes an action or a TD 
 return and the mean over all evaluations of each; the first evaluation whose return differs; and, over the SB3 log
 dumps (``train_log.csv``, every 4 episodes, values as printed: about 3 significant digits), the step of the first
 dump whose episode lengths or returns differ (the behaviour diverged by then) and of the first whose
-``train/loss`` differs (the critics had diverged by then, more than the printed digits show).
+``train/loss`` differs (the critics had diverged by then, more than the printed digits show); and the median of
+``train/q_max`` over the dumps after 100K steps (the critic's largest Q-value on a minibatch, as logged).
 """
 
 from __future__ import annotations
@@ -37,6 +38,14 @@ def first_difference(a: pd.DataFrame, b: pd.DataFrame, columns: list[str]) -> st
     return str(int(min(a["time/total_timesteps"].iloc[i], b["time/total_timesteps"].iloc[i])))
 
 
+LATE = 100_000
+
+
+def late_q_max(log: pd.DataFrame) -> float:
+    """The median of ``train/q_max`` over the log dumps after ``LATE`` steps."""
+    return float(log.loc[log["time/total_timesteps"] > LATE, "train/q_max"].dropna().median())
+
+
 def main() -> None:
     records, _ = report.load_run(BLOCK)
     found = {(r.job.env, r.job.seed, r.job.label): r for r in records}
@@ -51,7 +60,8 @@ def main() -> None:
                      "mean f32": round(float(f32.returns.mean()), 1), "mean f16": round(float(f16.returns.mean()), 1),
                      "first eval differing": evals[0] if evals else "none",
                      "episodes differ by": first_difference(log32, log16, ["time/total_timesteps", "rollout/ep_rew_mean"]),
-                     "losses differ by": first_difference(log32, log16, ["train/loss"])})  # fmt: skip
+                     "losses differ by": first_difference(log32, log16, ["train/loss"]),
+                     "q_max f32 >100K": round(late_q_max(log32)), "q_max f16 >100K": round(late_q_max(log16))})  # fmt: skip
     with pd.option_context("display.width", 250, "display.max_columns", 20):
         print(pd.DataFrame(rows).to_string(index=False))
 
