@@ -224,8 +224,9 @@ def test_a_deferred_interrupt_reaches_python_handlers_after_the_block(ctrl_c_rai
     signal.signal(signal.SIGINT, handler)
     with deferred_interrupts():
         os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
         assert calls == []
-    assert calls == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is handler
+    assert calls == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is handler  # once, however many came
     with deferred_interrupts():
         pass
     assert calls == [signal.SIGINT]
