@@ -855,6 +855,7 @@ def local_ray():  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.skipif(not _zoo_available(), reason="staq_sb3.zoo not importable yet")
+@pytest.mark.xdist_group("local-ray")  # one Ray instance, on one xdist worker
 def test_ray_launcher_runs_smoke_jobs_on_a_local_instance(local_ray, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     from benchmark.grid import resolve_entry_point
     from benchmark.launchers import RayLauncher
@@ -869,6 +870,7 @@ def test_ray_launcher_runs_smoke_jobs_on_a_local_instance(local_ray, tmp_path: P
     assert len(report.pd.read_csv(written["results_csv"])) == 2
 
 
+@pytest.mark.xdist_group("local-ray")
 def test_ray_launcher_copies_results_back_without_a_shared_file_system(
     local_ray, tmp_path: Path, fakezoo: Path
 ) -> None:  # type: ignore[no-untyped-def]

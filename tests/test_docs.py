@@ -309,6 +309,7 @@ def built_docs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.xdist_group("built-docs")  # one xdist worker builds the docs once for both
 def test_docs_build(built_docs: Path) -> None:
     for page in ("index", "modules/staq", "modules/mdqn", "guide/rl_zoo", "guide/benchmark", "guide/performance"):
         assert (built_docs / f"{page}.html").is_file(), page
@@ -336,6 +337,7 @@ def _public_modules() -> list[str]:
     return names
 
 
+@pytest.mark.xdist_group("built-docs")
 def test_the_api_reference_documents_every_public_name(built_docs: Path) -> None:
     import importlib
     import inspect

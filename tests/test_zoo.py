@@ -443,6 +443,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.xdist_group("zoo-trained")  # one xdist worker trains once for all four
 def test_python_m_rl_zoo3_train_saves_the_model(trained: dict[str, Path], algo: str) -> None:
     run_dir = trained[algo] / "logs" / algo / "CartPole-v1_1"
     assert (run_dir / "CartPole-v1.zip").is_file()
@@ -452,6 +453,7 @@ def test_python_m_rl_zoo3_train_saves_the_model(trained: dict[str, Path], algo: 
 
 
 @pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.xdist_group("zoo-trained")
 def test_python_m_rl_zoo3_enjoy_runs_the_trained_model(trained: dict[str, Path], algo: str) -> None:
     args = [
         "--algo",
