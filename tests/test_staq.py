@@ -624,7 +624,7 @@ def test_live_vecnormalize_statistics_make_every_target_use_the_stack_itself():
 
 # -- what the review of the redesign found (interrupts while acting, rebuilds, stamps, resumed checkpoints) --------
 @pytest.mark.parametrize("overlap", [False, True])
-def test_an_interrupted_or_failed_acting_pass_leaves_a_stale_row_that_is_recomputed(overlap):
+def test_an_interrupted_or_failed_acting_pass_leaves_a_stale_row_that_is_recomputed(overlap, tmp_path):
     model = model_with_data(overlap_acting=overlap)
     calls = {"n": 0}
     logits_of = model._logits_of
@@ -641,7 +641,7 @@ def test_an_interrupted_or_failed_acting_pass_leaves_a_stale_row_that_is_recompu
     stale = model.replay_buffer.stale_rows
     # off: the row is stale; on: the gradient step that followed the failed job may have recomputed it already
     assert stale == {model.replay_buffer.newest_row} if not overlap else stale <= {model.replay_buffer.newest_row}
-    model.save_replay_buffer("/tmp/staq-stale-buffer")  # repaired first: the saved buffer is whole
+    model.save_replay_buffer(tmp_path / "buffer")  # repaired first: the saved buffer is whole
     assert not model.replay_buffer.stale_rows
     model.replay_buffer.stale_rows.add(model.replay_buffer.newest_row)
     model.learn(300, reset_num_timesteps=False)  # and learning goes on, the row recomputed
@@ -649,14 +649,14 @@ def test_an_interrupted_or_failed_acting_pass_leaves_a_stale_row_that_is_recompu
     assert_cache_is_the_stack(model)
 
 
-def test_a_submit_interrupted_before_the_worker_took_the_job_does_not_hang_the_buffer():
+def test_a_submit_interrupted_before_the_worker_took_the_job_does_not_hang_the_buffer(tmp_path):
     model = model_with_data(overlap_acting=True)
     submit = model._acting.worker.submit
     model._acting.worker.submit = lambda *args: (_ for _ in ()).throw(KeyboardInterrupt)
     with pytest.raises(KeyboardInterrupt):
         model.learn(100, reset_num_timesteps=False)
     model._acting.worker.submit = submit
-    model.save_replay_buffer("/tmp/staq-submit-buffer")  # no row is waited for forever
+    model.save_replay_buffer(tmp_path / "buffer")  # no row is waited for forever
     model.learn(200, reset_num_timesteps=False)
     assert_cache_is_the_stack(model)
 

@@ -6,7 +6,9 @@ The two jobs of one (env, seed) differ only by ``stack_dtype``: they draw the sa
 order and act alike until a stored network's rounding changes an action or a TD target. Per pair: the final
 return and the mean over all evaluations of each; the first evaluation whose return differs; and, over the SB3 log
 dumps (``train_log.csv``, every 4 episodes, values as printed: about 3 significant digits), the step of the first
-dump whose episode lengths or returns differ (the behaviour diverged by then) and of the first whose
+dump whose ``train/kl`` or ``train/policy_entropy`` differs (computed from the stack, they carry its rounding
+from the first push on: a difference there can be that rounding alone, seen in the printed digits), of
+the first whose episode lengths or returns differ (the behaviour diverged by then) and of the first whose
 ``train/loss`` differs (the critics had diverged by then, more than the printed digits show); and the median of
 ``train/q_max`` over the dumps after 100K steps (the critic's largest Q-value on a minibatch, as logged).
 """
@@ -59,6 +61,7 @@ def main() -> None:
         rows.append({"env": env, "seed": seed, "final f32": round(f32.final, 1), "final f16": round(f16.final, 1),
                      "mean f32": round(float(f32.returns.mean()), 1), "mean f16": round(float(f16.returns.mean()), 1),
                      "first eval differing": evals[0] if evals else "none",
+                     "kl/entropy differ by": first_difference(log32, log16, ["train/kl", "train/policy_entropy"]),
                      "episodes differ by": first_difference(log32, log16, ["time/total_timesteps", "rollout/ep_rew_mean"]),
                      "losses differ by": first_difference(log32, log16, ["train/loss"]),
                      "q_max f32 >100K": round(late_q_max(log32)), "q_max f16 >100K": round(late_q_max(log16))})  # fmt: skip
