@@ -1,0 +1,91 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - staq
+  - - conf_file
+    - /work/runs/clone4/hyperparams/staq.yml
+  - - device
+    - auto
+  - - env
+    - Acrobot-v1
+  - - env_kwargs
+    - null
+  - - eval_env_kwargs
+    - null
+  - - eval_episodes
+    - 10
+  - - eval_freq
+    - 5000
+  - - gym_packages
+    - []
+  - - hyperparams
+    - ent_decay_steps: 50000
+      learning_starts: 1000
+      memory_size: 100
+      policy_update_interval: 1000
+      stack_dtype: float16
+  - - log_folder
+    - /work/runs/ac-s1-f16/jobs/Acrobot-v1/staq-f16/seed-1_steps-150000_fb30819e/zoo
+  - - log_interval
+    - -1
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 1
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - 150000
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - -1
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 1
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - ''
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []

@@ -1,0 +1,50 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - behavior
+    - epsilon_softmax
+  - - buffer_size
+    - 50000
+  - - ent_decay_steps
+    - 50000
+  - - ent_weight_final
+    - 0.4
+  - - ent_weight_initial
+    - 2.0
+  - - env_wrapper
+    - - staq_sb3.envs.PaperTimeLimit:
+          max_episode_steps: 5000
+  - - epsilon
+    - 0.05
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - kl_weight
+    - 20.0
+  - - learning_rate
+    - 0.0001
+  - - learning_starts
+    - 1000
+  - - memory_size
+    - 100
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - policy_update_interval
+    - 1000
+  - - reward_scale
+    - 10.0
+  - - target_agg
+    - mean
+  - - target_estimate
+    - sample
+  - - target_update_interval
+    - 200
+  - - train_freq
+    - 1
+  - - weight_correction
+    - true
