@@ -508,6 +508,17 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         return super()._init_callback(_with_final_update(callback), progress_bar)
 
     # -- saving ------------------------------------------------------------------------------------------
+    def _checkpoint_state(self) -> dict[str, Any]:
+        """What a :class:`~staq_sb3.resume.ResumableCheckpoint` keeps beyond the save file and the replay buffer:
+        the acting logits of the last observation (recomputing them alone could round otherwise than the batch
+        they were computed in) and the critic's log accumulators since the last dump."""
+        return {"acting_logits": self._acting.held(), "critic_log": dict(vars(self._critic_log))}
+
+    def _restore_checkpoint_state(self, state: dict[str, Any]) -> None:
+        logits = state["acting_logits"]
+        self._acting.hold(None if logits is None else logits.to(self.device))
+        vars(self._critic_log).update(state["critic_log"])
+
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "q_net", "twin_targets", "_critic_log", "_cache_statistics"]
         return [*super()._excluded_save_params(), *excluded]

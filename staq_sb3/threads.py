@@ -360,6 +360,17 @@ class ActingPipeline:
         self.join()
         self._logits = None
 
+    def held(self) -> th.Tensor | None:
+        """The acting logits of the last observation (after waiting), or None: what a checkpoint keeps."""
+        self.join()
+        assert not isinstance(self._logits, Future)
+        return self._logits
+
+    def hold(self, logits: th.Tensor | None) -> None:
+        """Take ``logits`` as the acting logits of the last observation (a resumed checkpoint's)."""
+        self.join()
+        self._logits = logits
+
     def minibatches(
         self, n: int, draw: Callable[[], D], compute: Callable[[D], T], prefetch: Callable[[int], bool]
     ) -> Iterator[T]:
