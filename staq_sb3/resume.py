@@ -111,7 +111,17 @@ _MODEL_KEEP = (
 )
 """Saved model attributes not restored: spaces (their generators are), the device, this ``learn()``'s budget,
 wall-clock bookkeeping and what only changes printing."""
-_UNCHECKED_ARGUMENTS = ("self", "env", "seed", "verbose", "tensorboard_log", "device", "_init_setup_model")
+_UNCHECKED_ARGUMENTS = (
+    "self",
+    "env",
+    "seed",
+    "verbose",
+    "tensorboard_log",
+    "device",
+    "_init_setup_model",
+    "overlap_acting",
+    "overlap_targets",
+)
 """Constructor arguments a resume may change: none of them changes what the run computes after the restore
 (StaQ's worker settings, ``overlap_*``, are not saved at all)."""
 
@@ -609,7 +619,9 @@ class ResumableCheckpoint(BaseCallback):
             shutil.rmtree(old, ignore_errors=True)
         self._last_step, self._last_time = model.num_timesteps, time.monotonic()
         if self.verbose >= 1:
-            print(f"staq_sb3: checkpoint at step {model.num_timesteps}: {target} ({size / 1e6:.1f} MB)", file=sys.stderr)
+            print(
+                f"staq_sb3: checkpoint at step {model.num_timesteps}: {target} ({size / 1e6:.1f} MB)", file=sys.stderr
+            )
         return target
 
     def _capture(self) -> dict[str, Any]:
@@ -637,7 +649,10 @@ class ResumableCheckpoint(BaseCallback):
                 "torch": th.get_rng_state(),
                 "cuda": th.cuda.get_rng_state_all() if th.cuda.is_initialized() else None,
             },
-            "spaces": {"action": _space_state(model.action_space), "observation": _space_state(model.observation_space)},
+            "spaces": {
+                "action": _space_state(model.action_space),
+                "observation": _space_state(model.observation_space),
+            },
             "env": capture_vec_env(model.env, "training env", self.env_state),
             "callbacks": [
                 _capture_callback(cb, f"callback {i} ({type(cb).__name__})", self.env_state)
