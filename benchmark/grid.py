@@ -35,11 +35,15 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "CHECKPOINT_DIR",
     "DEFAULT_ENTRY_POINT",
     "FALLBACK_ENTRY_POINT",
     "PROJECT_ROOT",
+    "RESUMABLE_ALGOS",
+    "CheckpointPolicy",
     "Job",
     "build_command",
+    "checkpoints_job",
     "conf_name",
     "env_slug",
     "env_unavailable_reason",
@@ -322,6 +326,41 @@ def job_conf_file(job: Job, project_root: Path = PROJECT_ROOT) -> Path | None:
     return conf
 
 
+RESUMABLE_ALGOS = frozenset({"staq", "mdqn", "dqn", "qrdqn", "sac", "td3", "tqc", "ddpg", "crossq"})
+"""Zoo algorithms a job checkpoints and resumes (SB3's off-policy ones, :mod:`staq_sb3.resume`); the others
+(PPO, TRPO, A2C) start again from step 0 when stopped."""
+
+CHECKPOINT_DIR = "checkpoints"
+"""A resumable job's checkpoints, in its directory (never archived)."""
+
+
+@dataclass(frozen=True)
+class CheckpointPolicy:
+    """When a resumable job writes a checkpoint (besides SIGTERM / SIGINT, which always write one).
+
+    :param every_steps: environment steps between checkpoints (0: none by steps)
+    :param every_seconds: wall-clock seconds between checkpoints (0: none by time)
+    """
+
+    every_steps: int = 25_000
+    every_seconds: float = 600.0
+
+    def callback_override(self) -> str:
+        """The ``--hyperparams`` item that adds :class:`staq_sb3.resume.ResumableCheckpoint` to a zoo job."""
+        options = {
+            "path": CHECKPOINT_DIR,
+            "every_steps": self.every_steps,
+            "every_seconds": self.every_seconds,
+            "rewind_stdout": True,
+        }
+        return f"callback:[{{'staq_sb3.resume.ResumableCheckpoint': {options!r}}}]"
+
+
+def checkpoints_job(job: Job, entry_point: str, checkpoint: CheckpointPolicy | None) -> bool:
+    """Whether ``job`` runs with checkpoints: a policy is given, the algorithm is resumable, staq_sb3 is there."""
+    return checkpoint is not None and job.algo in RESUMABLE_ALGOS and entry_point == DEFAULT_ENTRY_POINT
+
+
 def build_command(
     job: Job,
     zoo_dir: Path,
@@ -329,6 +368,7 @@ def build_command(
     entry_point: str = DEFAULT_ENTRY_POINT,
     conf_file: Path | None = None,
     num_threads: int = 1,
+    checkpoint: CheckpointPolicy | None = None,
 ) -> list[str]:
     """The RL-Zoo training command of ``job`` (the only place a zoo command line is built).
 
@@ -342,7 +382,11 @@ def build_command(
         RL-Zoo script (``rl_zoo3.train``) does not
     :param conf_file: ``--conf-file`` (``None``: RL-Zoo's default ``hyperparams/<algo>.yml``)
     :param num_threads: torch threads of the process (``--num-threads``)
+    :param checkpoint: resumable algorithms (:data:`RESUMABLE_ALGOS`) add a ``ResumableCheckpoint`` callback
+        writing to ``checkpoints/`` in the job's directory (the command's working directory); not part of the
+        job's identity (it changes when the run is saved, not what it computes)
     :return: argv list
+    :raises ValueError: a job whose overrides set ``callback`` itself, with checkpoints asked for
     """
     cmd = [python, "-m", entry_point]
     if entry_point == DEFAULT_ENTRY_POINT:
@@ -359,6 +403,12 @@ def build_command(
     ]  # fmt: skip
     if conf_file is not None:
         cmd += ["--conf-file", str(conf_file)]
-    if job.hyperparams:
-        cmd += ["--hyperparams", *(f"{key}:{value}" for key, value in job.hyperparams)]
+    overrides = [f"{key}:{value}" for key, value in job.hyperparams]
+    if checkpoints_job(job, entry_point, checkpoint):
+        assert checkpoint is not None
+        if any(key == "callback" for key, _ in job.hyperparams):
+            raise ValueError(f"{job.name}: its callback override leaves no room for checkpoints (--checkpoint-every 0)")
+        overrides.append(checkpoint.callback_override())
+    if overrides:
+        cmd += ["--hyperparams", *overrides]
     return cmd

@@ -49,7 +49,15 @@ from pathlib import Path
 from queue import Empty, Queue
 from typing import Any, Literal, Protocol
 
-from benchmark.grid import PROJECT_ROOT, Job, build_command, job_conf_file
+from benchmark.grid import (
+    CHECKPOINT_DIR,
+    PROJECT_ROOT,
+    CheckpointPolicy,
+    Job,
+    build_command,
+    checkpoints_job,
+    job_conf_file,
+)
 
 __all__ = [
     "DONE",
@@ -316,6 +324,7 @@ class ExecContext:
     :param timeout_s: wall-clock limit per job in seconds (``None``: none)
     :param project_root: source tree put on the job's ``PYTHONPATH`` (skipped if absent on the node)
     :param env: extra environment variables of the job processes (applied on the executing node)
+    :param checkpoint: how often resumable jobs checkpoint (``None``: never; a stopped job starts again)
     """
 
     entry_point: str
@@ -324,6 +333,7 @@ class ExecContext:
     timeout_s: float | None = None
     project_root: str = str(PROJECT_ROOT)
     env: dict[str, str] = field(default_factory=dict)
+    checkpoint: CheckpointPolicy | None = None
 
 
 @dataclass
@@ -399,6 +409,23 @@ def _die_with_parent_fn() -> Any:
     return die_with_parent
 
 
+CHECKPOINT_GRACE_S = 180.0
+"""How long a stopped job that checkpoints gets to finish its step and write its checkpoint before SIGKILL."""
+
+
+def latest_job_checkpoint(directory: Path) -> tuple[Path, int] | None:
+    """The newest complete checkpoint of a job directory and its step (see :mod:`staq_sb3.resume`), or None."""
+    found = []
+    for folder in (Path(directory) / CHECKPOINT_DIR).glob("step-*"):
+        step = folder.name.removeprefix("step-")
+        if step.isdigit() and (folder / "meta.json").is_file():
+            found.append((int(step), folder))
+    if not found:
+        return None
+    step, folder = max(found)
+    return folder, step
+
+
 def _kill(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
     """Terminate the process group of ``proc`` (SIGTERM, then SIGKILL after ``grace_s``)."""
     if proc.poll() is not None:
@@ -444,35 +471,101 @@ def execute_job(
     if (directory / DONE).is_file():
         recorded = json.loads((directory / DONE).read_text())
         return Outcome(job, "done", float(recorded.get("wall_time_s", 0.0)), 0, "already complete")
+    resumable = checkpoints_job(job, ctx.entry_point, ctx.checkpoint) and (directory / JOB_JSON).is_file()
+    if resumable and latest_job_checkpoint(directory) is not None:
+        with FileLock(directory / JOB_LOCK).acquire(wait=JOB_LOCK_GRACE_S, note=lock_note()) as lock:
+            return _run_in(job, directory, ctx, lock, cancel, resume=True)
     move_aside(run_dir, job)
     directory.mkdir(parents=True)
     with FileLock(directory / JOB_LOCK).acquire(note=lock_note()) as lock:
         return _run_in(job, directory, ctx, lock, cancel)
 
 
-def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel: threading.Event | None) -> Outcome:
-    """Body of :func:`execute_job` in the fresh, locked ``directory``."""
+def _resume_refusal(record: dict[str, Any], current: dict[str, Any], conf_sha256: str | None) -> str | None:
+    """Why a job's checkpoint may not be resumed by this code (None: it may): a resume continues one run, under
+    the commit and configuration file that started it."""
+    started = record.get("source") or {}
+    if started.get("commit") is None or current.get("commit") is None:
+        return "the commit that started it or this code's is unknown (not a git checkout)"
+    if started.get("dirty") or current.get("dirty"):
+        return "it or this code has uncommitted changes to the sources"
+    if started["commit"] != current["commit"]:
+        return f"it was started at commit {started['commit'][:12]}, this code is {current['commit'][:12]}"
+    if record.get("conf_sha256") != conf_sha256:
+        return "its configuration file changed since it started"
+    return None
+
+
+def _run_in(
+    job: Job,
+    directory: Path,
+    ctx: ExecContext,
+    lock: FileLock,
+    cancel: threading.Event | None,
+    resume: bool = False,
+) -> Outcome:
+    """Body of :func:`execute_job` in the fresh (or, ``resume``, the checkpointed), locked ``directory``."""
     done_path = directory / DONE
     python = ctx.python or sys.executable
     conf_file = job_conf_file(job, Path(ctx.project_root))
-    command = build_command(job, directory / "zoo", python, ctx.entry_point, conf_file, ctx.num_threads)
-    record: dict[str, Any] = {
-        "job": job.identity(),
-        "command": command,
-        "entry_point": ctx.entry_point,
-        "conf_file": str(conf_file) if conf_file else None,
-        "conf_sha256": hashlib.sha256(conf_file.read_bytes()).hexdigest() if conf_file else None,
-        "host": socket.gethostname(),
-        "source": source_version(Path(ctx.project_root)),
-        "started_at": _utc_now(),
-    }
+    checkpoint = ctx.checkpoint if checkpoints_job(job, ctx.entry_point, ctx.checkpoint) else None
+    command = build_command(job, directory / "zoo", python, ctx.entry_point, conf_file, ctx.num_threads, checkpoint)
+    conf_sha256 = hashlib.sha256(conf_file.read_bytes()).hexdigest() if conf_file else None
+    source = source_version(Path(ctx.project_root))
+    log_mode = "wb"
+    if resume:
+        record: dict[str, Any] = json.loads((directory / JOB_JSON).read_text())
+        latest = latest_job_checkpoint(directory)
+        assert latest is not None
+        refusal = _resume_refusal(record, source, conf_sha256)
+        if refusal is not None:
+            message = (
+                f"resume refused: {refusal}. Run it under the code that started it, or remove "
+                f"{directory / CHECKPOINT_DIR} to start it again from step 0"
+            )
+            _write_failed(directory, record, None, 0.0, message)
+            return Outcome(job, "failed", 0.0, None, message)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+        if (directory / "zoo").exists():  # the resumed zoo process writes the same folders anew, whole
+            (directory / "resumed" / stamp).mkdir(parents=True)
+            shutil.move(str(directory / "zoo"), str(directory / "resumed" / stamp / "zoo"))
+        try:  # the time the stopped attempt ran (from its marker, when it left one)
+            before = float(json.loads((directory / FAILED).read_text()).get("wall_time_s", 0.0))
+        except (OSError, ValueError, AttributeError):
+            before = 0.0
+        (directory / FAILED).unlink(missing_ok=True)
+        record["command"] = command
+        resume_entry = {
+            "checkpoint": latest[0].name,
+            "num_timesteps": latest[1],
+            "at": _utc_now(),
+            "host": socket.gethostname(),
+            "stopped_attempt_wall_time_s": round(before, 3),
+        }
+        record["resumes"] = [*record.get("resumes", []), resume_entry]
+        log_mode = "ab"
+    else:
+        record = {
+            "job": job.identity(),
+            "command": command,
+            "entry_point": ctx.entry_point,
+            "conf_file": str(conf_file) if conf_file else None,
+            "conf_sha256": conf_sha256,
+            "host": socket.gethostname(),
+            "source": source,
+            "started_at": _utc_now(),
+        }
     _write_json_atomic(directory / JOB_JSON, record)
 
     start = time.monotonic()
     status: Status = "failed"
     message = ""
     returncode: int | None = None
-    with open(directory / "stdout.log", "wb") as out, open(directory / "stderr.log", "wb") as err:
+    grace = CHECKPOINT_GRACE_S if checkpoint is not None else 5.0
+    with open(directory / "stdout.log", log_mode) as out, open(directory / "stderr.log", log_mode) as err:
+        if resume:
+            err.write(f"benchmark.run: resuming from {CHECKPOINT_DIR}/{latest[0].name} at {_utc_now()}\n".encode())
+            err.flush()
         proc = subprocess.Popen(
             command,
             cwd=directory,
@@ -493,7 +586,7 @@ def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel:
                 except subprocess.TimeoutExpired:
                     pass
                 if cancel is not None and cancel.is_set():
-                    _kill(proc)
+                    _kill(proc, grace)
                     status, message = "interrupted", "interrupted by the runner"
                     break
                 if ctx.timeout_s is not None and time.monotonic() - start > ctx.timeout_s:
@@ -501,7 +594,7 @@ def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel:
                     message = f"timed out after {ctx.timeout_s:g} s"
                     break
         except BaseException:  # KeyboardInterrupt, Ray cancellation: never leave the process behind
-            _kill(proc)
+            _kill(proc, grace)
             _write_failed(directory, record, proc.returncode, time.monotonic() - start, "interrupted")
             raise
     wall = time.monotonic() - start
@@ -510,18 +603,22 @@ def _run_in(job: Job, directory: Path, ctx: ExecContext, lock: FileLock, cancel:
     if not message:
         if returncode != 0:
             message = f"exit status {returncode}"
+            if checkpoint is not None and (latest := latest_job_checkpoint(directory)) is not None:
+                message += f"; checkpoint at step {latest[1]}: re-run the same command to resume"
         elif (evaluations := find_evaluations(directory)) is None:
             message = "exit status 0 but no evaluations.npz was written"
         else:
             status = "done"
+            earlier = sum(float(r.get("stopped_attempt_wall_time_s", 0.0)) for r in record.get("resumes", []))
             done = {
                 **record,
                 "returncode": returncode,
-                "wall_time_s": round(wall, 3),
+                "wall_time_s": round(wall + earlier, 3),  # every attempt's (steps redone after a resume included)
                 "finished_at": _utc_now(),
                 "evaluations": evaluations.relative_to(directory).as_posix(),
             }
             _write_json_atomic(done_path, done)
+            shutil.rmtree(directory / CHECKPOINT_DIR, ignore_errors=True)  # a finished job needs none
             return Outcome(job, "done", wall, returncode)
     _write_failed(directory, record, returncode, wall, message)
     return Outcome(job, status, wall, returncode, message)

@@ -35,6 +35,7 @@ from typing import Any, Self
 
 from benchmark.grid import (
     FALLBACK_ENTRY_POINT,
+    CheckpointPolicy,
     Job,
     build_command,
     env_unavailable_reason,
@@ -351,6 +352,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--entry-point", default="auto", help="zoo module (auto: staq_sb3.zoo if importable)")
     run.add_argument("--num-threads", type=int, default=1, help="torch/OpenMP threads per job (default: 1)")
     run.add_argument("--job-timeout", type=float, default=None, help="seconds before a job is killed (failed)")
+    run.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=25_000,
+        metavar="STEPS",
+        help="off-policy jobs (staq, dqn, mdqn, ...) checkpoint every STEPS environment steps, every "
+        "--checkpoint-minutes and when stopped, and a re-run resumes them from there (0 with "
+        "--checkpoint-minutes 0: no checkpoints, a stopped job starts again; default: 25000)",
+    )
+    run.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=10.0,
+        metavar="MIN",
+        help="wall-clock minutes between checkpoints (0: by steps only; default: 10)",
+    )
     run.add_argument("--skip-failed", action="store_true", help="do not retry jobs that failed before")
     run.add_argument("--dry-run", action="store_true", help="print the jobs' commands and exit")
     run.add_argument("--report", action="store_true", help="run benchmark.report on --out at the end")
@@ -368,6 +385,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.num_threads < 1:
         parser.error(f"--num-threads must be >= 1, got {args.num_threads}")
+    if args.checkpoint_every < 0 or args.checkpoint_minutes < 0:
+        parser.error(
+            f"--checkpoint-every and --checkpoint-minutes must be >= 0, got {args.checkpoint_every} and "
+            f"{args.checkpoint_minutes}"
+        )
     return args
 
 
@@ -397,13 +419,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"benchmark.run: staq_sb3.zoo is not importable: using {FALLBACK_ENTRY_POINT} (no staq / mdqn)",
             file=sys.stderr,
         )
-    ctx = ExecContext(entry_point=entry_point, num_threads=args.num_threads, timeout_s=args.job_timeout)
+    checkpoint = None
+    if args.checkpoint_every or args.checkpoint_minutes:
+        checkpoint = CheckpointPolicy(every_steps=args.checkpoint_every, every_seconds=60.0 * args.checkpoint_minutes)
+    ctx = ExecContext(
+        entry_point=entry_point, num_threads=args.num_threads, timeout_s=args.job_timeout, checkpoint=checkpoint
+    )
     if args.dry_run:
         for job in jobs:
             state = "complete" if is_complete(out, job) else "to run"
             zoo_dir = job_dir(out, job) / "zoo"
             conf = job_conf_file(job)
-            command = build_command(job, zoo_dir, sys.executable, entry_point, conf, ctx.num_threads)
+            command = build_command(job, zoo_dir, sys.executable, entry_point, conf, ctx.num_threads, checkpoint)
             print(f"# {job.name} ({state})\n{' '.join(command)}")
         return 0
 
