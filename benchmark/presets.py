@@ -1,5 +1,5 @@
 """Named benchmark grids: ``smoke``, ``cpu``, ``cpu-staq-paper``, ``minatar-cnn``, ``beyond-cpu``, ``paper``,
-``ablation-m``, ``ablation-m-cpu``, ``half-cpu``.
+``ablation-m``, ``ablation-m-cpu``, ``half-cpu``, ``full-stack``, ``paper-acrobot-long``.
 
 Every preset lists, visibly, the ``--hyperparams`` overrides it adds on top of the config files
 (``hyperparams/<algo>.yml``, the paper's configs), keyed by zoo algorithm or label (see
@@ -143,6 +143,12 @@ HALF_CPU_OVERRIDES: dict[str, dict[str, str]] = {
     "staq": dict(CPU_OVERRIDES["staq"]),
 }
 
+FULL_STACK_OVERRIDES: dict[str, dict[str, str]] = {
+    # StaQ (M=300, every other setting the paper's): a policy update every 800 steps instead of 5000, so that the
+    # stack is full from 800 * 300 + learning_starts = 240K + learning_starts steps, the last 60% of a 600K run
+    "staq": {"policy_update_interval": "800"},
+}
+
 PRESETS: dict[str, Preset] = {
     preset.name: preset
     for preset in (
@@ -192,6 +198,29 @@ PRESETS: dict[str, Preset] = {
             eval_freq=10_000,
             eval_episodes=5,
             overrides=MINATAR_CNN_OVERRIDES,
+        ),
+        Preset(
+            name="full-stack",
+            description="StaQ with a full M=300 stack (an update every 800 steps: full from ~240K) beside StaQ M=1, "
+            "DQN, M-DQN: Acrobot-v1, CartPole-v1, 3 seeds, 600K steps (days of CPU: resumable)",
+            algos=("staq", "staq-M1", "dqn", "mdqn"),
+            envs=("Acrobot-v1", "CartPole-v1"),
+            seeds=(0, 1, 2),
+            steps=600_000,
+            eval_freq=10_000,
+            eval_episodes=10,
+            overrides=FULL_STACK_OVERRIDES,
+        ),
+        Preset(
+            name="paper-acrobot-long",
+            description="StaQ at its paper configuration (update every 5000 steps: the stack full from ~1.5M) and "
+            "DQN on Acrobot-v1, seed 0, 2M steps (days of CPU: resumable)",
+            algos=("staq", "dqn"),
+            envs=("Acrobot-v1",),
+            seeds=(0,),
+            steps=2_000_000,
+            eval_freq=10_000,
+            eval_episodes=10,
         ),
         Preset(
             name="paper",
