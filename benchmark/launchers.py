@@ -603,8 +603,6 @@ def _run_in(
     if not message:
         if returncode != 0:
             message = f"exit status {returncode}"
-            if checkpoint is not None and (latest := latest_job_checkpoint(directory)) is not None:
-                message += f"; checkpoint at step {latest[1]}: re-run the same command to resume"
         elif (evaluations := find_evaluations(directory)) is None:
             message = "exit status 0 but no evaluations.npz was written"
         else:
@@ -620,6 +618,8 @@ def _run_in(
             _write_json_atomic(done_path, done)
             shutil.rmtree(directory / CHECKPOINT_DIR, ignore_errors=True)  # a finished job needs none
             return Outcome(job, "done", wall, returncode)
+    if checkpoint is not None and (latest := latest_job_checkpoint(directory)) is not None:
+        message += f"; checkpoint at step {latest[1]}: re-run the same command to resume"
     _write_failed(directory, record, returncode, wall, message)
     return Outcome(job, status, wall, returncode, message)
 
