@@ -53,6 +53,7 @@ __all__ = [
     "parse_overrides",
     "resolve_conf_file",
     "resolve_entry_point",
+    "unknown_env_message",
 ]
 
 PROJECT_ROOT: Path = Path(__file__).resolve().parent.parent
@@ -267,6 +268,40 @@ def env_unavailable_reason(env_id: str) -> str | None:
         if importlib.util.find_spec(module) is None:
             return f"{env_id} needs {package}, which is not installed"
     return None
+
+
+def unknown_env_message(env_id: str) -> str | None:
+    """Why ``env_id`` is no registered Gymnasium id (naming the nearest registered ones), or ``None`` if it is.
+
+    Registered: Gymnasium's own ids, this package's (:func:`staq_sb3.envs.register_envs`), the Arcade Learning
+    Environment's when ``ale_py`` is installed, and RL-Zoo's (``rl_zoo3.import_envs``). An id with a module
+    (``"my_pkg.envs:MyEnv-v0"``) is left to ``gym.make``.
+    """
+    import difflib
+
+    import gymnasium as gym
+
+    if ":" in env_id:
+        return None
+    if env_id in gym.envs.registry:
+        return None
+    root = str(PROJECT_ROOT)
+    if root not in sys.path:
+        sys.path.insert(0, root)
+    for module in ("staq_sb3.envs", "ale_py", "rl_zoo3.import_envs"):
+        try:
+            imported = importlib.import_module(module)
+        except Exception:  # an optional package that is missing or broken registers nothing
+            continue
+        if module == "staq_sb3.envs":
+            imported.register_envs()
+        elif module == "ale_py":
+            gym.register_envs(imported)
+        if env_id in gym.envs.registry:
+            return None
+    nearest = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
+    hint = f"; the nearest registered ids: {', '.join(nearest)}" if nearest else ""
+    return f"{env_id!r} is not a registered environment id{hint}"
 
 
 def resolve_entry_point(entry_point: str = "auto") -> str:

@@ -31,6 +31,7 @@ import hashlib
 import io
 import json
 import os
+import platform
 import shutil
 import signal
 import socket
@@ -260,6 +261,46 @@ def source_version(root: Path = PROJECT_ROOT) -> dict[str, Any]:
         return {"commit": None, "dirty": None}
     status = git("status", "--porcelain", "--", *SOURCE_PATHS)
     return {"commit": head.strip(), "dirty": None if status is None else bool(status.strip())}
+
+
+def machine_info() -> dict[str, Any]:
+    """What ran a job: CPU model, logical cores (and those this process may use), architecture, OS, Python and the
+    versions of torch, Stable-Baselines3, sb3-contrib, RL-Zoo and Gymnasium (read from their metadata, not imported)."""
+    from importlib import metadata
+
+    model, flags = None, None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if model is None and key.strip().lower() in ("model name", "hardware", "cpu model"):
+                model = value.strip()
+            if flags is None and key.strip().lower() == "flags":  # what the kernels' speed depends on
+                flags = sorted(
+                    set(value.split()) & {"avx", "avx2", "fma", "f16c", "avx512f", "avx512_bf16", "amx_bf16"}
+                )
+    except OSError:
+        pass
+    try:
+        usable: int | None = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = None
+    versions = {}
+    for package in ("torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return {
+        "host": socket.gethostname(),
+        "cpu": model or platform.processor() or None,
+        "cpu_flags": flags,
+        "logical_cpus": os.cpu_count(),
+        "usable_cpus": usable,
+        "machine": platform.machine(),
+        "os": platform.platform(),
+        "python": platform.python_version(),
+        "versions": versions,
+    }
 
 
 def _utc_now() -> str:
@@ -540,6 +581,7 @@ def _run_in(
             "num_timesteps": latest[1],
             "at": _utc_now(),
             "host": socket.gethostname(),
+            "machine": machine_info(),
             "stopped_attempt_wall_time_s": round(before, 3),
         }
         record["resumes"] = [*record.get("resumes", []), resume_entry]
@@ -552,6 +594,7 @@ def _run_in(
             "conf_file": str(conf_file) if conf_file else None,
             "conf_sha256": conf_sha256,
             "host": socket.gethostname(),
+            "machine": machine_info(),
             "source": source,
             "started_at": _utc_now(),
         }

@@ -156,11 +156,15 @@ def load_run(run_dir: Path, include_incomplete: bool = False) -> tuple[list[RunR
         if complete:
             try:
                 done = json.loads((directory / DONE).read_text())
-                recorded = done.get("evaluations")
-                evaluations = directory / recorded if recorded else None
-                source = describe_source(directory / DONE)
-            except (ValueError, AttributeError):
-                evaluations = None
+            except (OSError, ValueError) as exc:
+                notes.append(f"{directory}: unreadable {DONE} ({exc}); job skipped")
+                continue
+            recorded = done.get("evaluations") if isinstance(done, dict) else None
+            if not isinstance(done, dict) or not isinstance(recorded, (str, type(None))):
+                notes.append(f"{directory}: {DONE} is not a job marker (evaluations={recorded!r}); job skipped")
+                continue
+            evaluations = directory / recorded if recorded else None
+            source = describe_source(directory / DONE)
         if evaluations is None or not evaluations.is_file():
             evaluations = find_evaluations(directory)
         if evaluations is None:

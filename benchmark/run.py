@@ -34,6 +34,7 @@ from types import FrameType
 from typing import Any, Self
 
 from benchmark.grid import (
+    DEFAULT_ENTRY_POINT,
     FALLBACK_ENTRY_POINT,
     CheckpointPolicy,
     Job,
@@ -43,6 +44,7 @@ from benchmark.grid import (
     job_conf_file,
     parse_overrides,
     resolve_entry_point,
+    unknown_env_message,
 )
 from benchmark.launchers import (
     FAILED,
@@ -414,6 +416,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"benchmark.run: error: {exc}", file=sys.stderr)
         return 2
     entry_point = resolve_entry_point(args.entry_point)
+    if entry_point in (DEFAULT_ENTRY_POINT, FALLBACK_ENTRY_POINT):  # another entry point may know other envs
+        unknown = [message for env in dict.fromkeys(job.env for job in jobs) if (message := unknown_env_message(env))]
+        if unknown:
+            print(f"benchmark.run: error: --envs: {'; '.join(unknown)}", file=sys.stderr)
+            return 2
     if entry_point == FALLBACK_ENTRY_POINT and args.entry_point == "auto":
         print(
             f"benchmark.run: staq_sb3.zoo is not importable: using {FALLBACK_ENTRY_POINT} (no staq / mdqn)",

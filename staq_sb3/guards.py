@@ -199,7 +199,8 @@ class DataGuards:
             new_obs, reward = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
         self._refuse_non_finite("reward", "reward", reward, None)
         self._refuse_scaled_overflow(reward, vec_normalize)
-        self._refuse_non_finite("observation", "observation", new_obs, None)
+        # as the buffer will store them: a float64 value beyond float32's range is inf there
+        self._refuse_non_finite("observation", "observation", as_stored(new_obs, self.observation_space), None)
         for i in np.flatnonzero(dones):
             final = infos[i].get("terminal_observation")
             if final is not None:  # as the buffer will store it (a float64 value may be inf in float32)

@@ -27,7 +27,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
-from staq_sb3.stacked import STACK_DTYPES, QStack, StackInput, TwinTargets
+from staq_sb3.stacked import STACK_DTYPES, QStack, StackInput, StateDictError, TwinTargets
 from staq_sb3.torch_layers import MinAtarCNN, is_minatar_grid
 
 
@@ -188,7 +188,7 @@ class StaQPolicy(BasePolicy):
     def check_state_dict(self, state_dict: Mapping[str, th.Tensor], strict: bool = True) -> dict[str, th.Tensor]:
         """Everything ``load_state_dict`` checks, before anything is written; returns the dict in the current layout.
 
-        :raises ValueError: a stack's layout, memory size, ``count`` / ``pos`` or shapes do not fit, a tensor has
+        :raises StateDictError: a stack's layout, memory size, ``count`` / ``pos`` or shapes do not fit, a tensor has
             another shape than this policy's, or (``strict``) keys are missing or unexpected.
         """
         old = "q_net_targets."
@@ -199,7 +199,7 @@ class StaQPolicy(BasePolicy):
         own = self.state_dict()
         if strict and converted.keys() != own.keys():
             missing, extra = sorted(own.keys() - converted.keys()), sorted(converted.keys() - own.keys())
-            raise ValueError(
+            raise StateDictError(
                 f"the policy's parameters do not fit this model: missing {missing[:8]}, unexpected {extra[:8]}"
                 " (a model of another architecture, net_arch or policy)"
             )
@@ -209,10 +209,17 @@ class StaQPolicy(BasePolicy):
             if k in own and tuple(v.shape) != tuple(own[k].shape)
         ]
         if shapes:
-            raise ValueError(
+            raise StateDictError(
                 f"the policy's parameters do not fit this model: {'; '.join(shapes[:8])} (another net_arch or policy)"
             )
         return converted
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        """torch's ``load_state_dict``, all or nothing: the whole dict is checked first (with ``strict``, its keys
+        too: a missing or unexpected key raises :class:`~staq_sb3.stacked.StateDictError`, a ``RuntimeError`` as
+        torch's own), then loaded. ``strict=False`` loads what is given (a critic alone, say) and leaves the rest."""
+        self.check_state_dict(state_dict, strict=strict)
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def _load_from_state_dict(  # type: ignore[no-untyped-def]
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
@@ -220,7 +227,8 @@ class StaQPolicy(BasePolicy):
         # Everything is checked before any child (the critic first) is loaded, and old layouts are converted
         # in the dict the children are loaded from: a refused file changes nothing
         local = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
-        converted = self.check_state_dict(local, strict)
+        # torch passes strict=True here whatever the caller asked; the keys were checked by load_state_dict
+        converted = self.check_state_dict(local, strict=False)
         for key in [k for k in state_dict if k.startswith(prefix)]:
             del state_dict[key]
         state_dict.update({prefix + k: v for k, v in converted.items()})

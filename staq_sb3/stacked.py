@@ -80,6 +80,55 @@ copy of a whole stack at every step (160 MB for MinAtar CNNs, M = 300) cost more
 product itself and made a float16 stack 3x slower than a float32 one. A float32 stack is not copied."""
 
 
+def available_memory() -> int | None:
+    """Bytes of memory this machine can still give (``MemAvailable`` of ``/proc/meminfo``), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_stack_fits(capacity: int, per_network: int, dtype: str) -> None:
+    """Refuse (``ValueError``, naming ``memory_size``) a stack larger than the memory available, before allocating it."""
+    needed, available = capacity * per_network, available_memory()
+    if available is not None and needed > available:
+        raise ValueError(
+            f"memory_size={capacity} is invalid: the stack would take {needed / 1e9:.3g} GB ({capacity} networks of "
+            f"{per_network / 1e6:.3g} MB in {dtype}), more than the {available / 1e9:.3g} GB of memory available; "
+            f"expected memory_size <= {max(1, available // max(1, per_network))} here (or a smaller network, or "
+            "stack_dtype='float16' / 'bfloat16' for half the bytes)"
+        )
+
+
+def check_representable(name: str, tensor: th.Tensor, dtype: th.dtype) -> None:
+    """Refuse (``ValueError``) a finite tensor that ``dtype`` (a half stack's) would turn inf: naming the tensor,
+    its largest magnitude, the dtype and what to use instead. Nothing is written."""
+    if not tensor.is_floating_point() or not dtype.is_floating_point or th.finfo(dtype).max >= th.finfo(tensor.dtype).max:
+        return
+    finite = tensor[th.isfinite(tensor)]
+    if finite.numel() == 0:
+        return
+    largest = float(finite.abs().max())
+    if largest > th.finfo(dtype).max:
+        alternative = "bfloat16 (float32's range) or float32" if dtype == th.float16 else "float32"
+        raise StateDictError(
+            f"{name} holds {largest:.6g}, beyond {str(dtype).removeprefix('torch.')}'s largest value "
+            f"{th.finfo(dtype).max:.6g}: a stack of that dtype would store inf. Use stack_dtype={alternative}, or "
+            "scale the rewards down (reward_scale)"
+        )
+
+
+class StateDictError(ValueError, RuntimeError):
+    """A state dict that does not fit a stack or a policy, refused before anything is written.
+
+    Both a ``ValueError`` (this package's errors for bad input) and a ``RuntimeError`` (what torch's
+    ``load_state_dict`` and SB3's tests expect of a strict load with missing or unexpected keys)."""
+
+
 class Float32Scratch:
     """Float32 copies of half-precision weights, written pass after pass into one buffer per thread (the acting
     worker and the main thread may evaluate a stack at once), grown to the largest pass and then reused. A copy
@@ -397,7 +446,12 @@ class QStack(nn.Module):
         self._names: list[str] = []  # parameters first, then buffers
         self._shapes: dict[str, tuple[int, ...]] = {}  # the template's shape of each
         self._transposed = frozenset(linear_weights)
-        for name, t in itertools.chain(template.named_parameters(), template.named_buffers()):
+        tensors = list(itertools.chain(template.named_parameters(), template.named_buffers()))
+        per_network = sum(
+            t.numel() * (STACK_DTYPES[dtype].itemsize if t.is_floating_point() else t.element_size()) for _, t in tensors
+        )
+        check_stack_fits(capacity, per_network, dtype)
+        for name, t in tensors:
             shape = tuple(t.shape)
             stored_shape = shape[::-1] if name in linear_weights else shape
             stored_dtype = STACK_DTYPES[dtype] if t.is_floating_point() else t.dtype
@@ -484,7 +538,9 @@ class QStack(nn.Module):
         for name in self._names:
             t = source[name].detach()
             t = t.T if name in self._transposed else t
-            staged[name] = t.to(getattr(self, _slot_key(name)).dtype, copy=True).contiguous().unsqueeze(0)
+            stored_dtype = getattr(self, _slot_key(name)).dtype
+            check_representable(f"q_net's {name}", t, stored_dtype)
+            staged[name] = t.to(stored_dtype, copy=True).contiguous().unsqueeze(0)
         return staged
 
     def staged_q_values(self, staged: Stored, x: StackInput) -> th.Tensor:
@@ -585,47 +641,49 @@ class QStack(nn.Module):
 
     # -- state dicts -----------------------------------------------------------------------------------
     def check_state_dict(self, state_dict: Mapping[str, th.Tensor], prefix: str = "") -> None:
-        """Refuse (``ValueError``) a state dict of another layout, of other shapes, or with ``count`` / ``pos``
+        """Refuse (:class:`StateDictError`) a state dict of another layout, of other shapes, or with ``count`` / ``pos``
         out of range. Called before anything is copied (by ``load_state_dict`` and by the policy, before it
         loads any of its children), so that a refused file changes nothing."""
         version = state_dict.get(prefix + "layout_version")
         if version is not None and int(version) not in (2, 3, LAYOUT_VERSION):
-            raise ValueError(
+            raise StateDictError(
                 f"stacked Q-network saved with layout_version {int(version)}, this code reads 2, 3 and {LAYOUT_VERSION}"
             )
         capacity = state_dict.get(prefix + "slot_weights")
         if capacity is not None and capacity.shape != (self.capacity,):
-            raise ValueError(
+            raise StateDictError(
                 f"memory_size={self.capacity} is invalid for this file: its stack has memory_size={capacity.shape[0]}"
                 " (load the model as saved, without overriding memory_size)"
             )
         count, pos = state_dict.get(prefix + "count"), state_dict.get(prefix + "pos")
         if count is not None and not 0 <= int(count) <= self.capacity:
-            raise ValueError(f"count={int(count)} is invalid: expected an integer in [0, capacity={self.capacity}]")
+            raise StateDictError(f"count={int(count)} is invalid: expected an integer in [0, capacity={self.capacity}]")
         if pos is not None and not 0 <= int(pos) < self.capacity:
-            raise ValueError(f"pos={int(pos)} is invalid: expected an integer in [0, capacity={self.capacity})")
+            raise StateDictError(f"pos={int(pos)} is invalid: expected an integer in [0, capacity={self.capacity})")
         if count is not None and pos is not None and int(count) < self.capacity and int(pos) != int(count):
-            raise ValueError(
+            raise StateDictError(
                 f"pos={int(pos)} is invalid: a stack holding count={int(count)} < capacity={self.capacity} "
                 f"networks writes next at pos=count"
             )
         weights = state_dict.get(prefix + "slot_weights")
         if count is not None and weights is not None and weights.shape == (self.capacity,):
             if int(count) < self.capacity and bool((weights[int(count) :] != 0).any()):
-                raise ValueError(
+                raise StateDictError(
                     f"count={int(count)} is invalid: slots beyond it hold non-zero weights (a stack of more networks)"
                 )
             if not bool(th.isfinite(weights).all()):
-                raise ValueError("slot_weights is invalid: it holds NaN or inf")
+                raise StateDictError("slot_weights is invalid: it holds NaN or inf")
         converted = self.converted_state_dict(state_dict, prefix)
         own = self.state_dict()
         for key, value in own.items():
             theirs = converted.get(prefix + key)
             if theirs is not None and tuple(theirs.shape) != tuple(value.shape):
-                raise ValueError(
+                raise StateDictError(
                     f"{prefix}{key} has shape {tuple(theirs.shape)} in the file, this stack's is {tuple(value.shape)} "
                     "(a stack of another architecture)"
                 )
+            if theirs is not None and key.startswith("slot__"):
+                check_representable(f"{prefix}{key}", theirs, value.dtype)
 
     def converted_state_dict(self, state_dict: Mapping[str, th.Tensor], prefix: str = "") -> dict[str, th.Tensor]:
         """``state_dict`` with this stack's entries (under ``prefix``) in the current layout: files of layout 2
@@ -678,7 +736,7 @@ class TwinTargets(QStack):
         """As :meth:`QStack.check_state_dict`; the targets are always two networks (``count`` 2)."""
         count = state_dict.get(prefix + "count")
         if count is not None and int(count) != 2:
-            raise ValueError(f"count={int(count)} is invalid: twin targets hold two networks")
+            raise StateDictError(f"count={int(count)} is invalid: twin targets hold two networks")
         super().check_state_dict(state_dict, prefix)
 
     def update(self, q_net: nn.Module) -> None:

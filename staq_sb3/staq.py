@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pathlib
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -28,7 +29,13 @@ from staq_sb3.guards import (
 from staq_sb3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, StaQPolicy
 from staq_sb3.stacked import QStack, TwinTargets
 from staq_sb3.threads import WorkerScheduling, deferred_interrupts, overlap_enabled, stack_observations
-from staq_sb3.validation import STAQ_ARGUMENTS, check_discrete_action_space, staq_relations, validated
+from staq_sb3.validation import (
+    STAQ_ARGUMENTS,
+    check_discrete_action_space,
+    check_mirror_descent_weights,
+    staq_relations,
+    validated,
+)
 
 SelfStaQ = TypeVar("SelfStaQ", bound="StaQ")
 
@@ -242,6 +249,13 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         check_discrete_action_space("StaQ", self.action_space, min_actions=2)
+        check_mirror_descent_weights(
+            self.kl_weight,
+            min(self.ent_weight_initial, self.ent_weight_final),
+            int(self.action_space.n),
+            self.memory_size,
+            self.weight_correction,
+        )
         # SB3's choice of buffer (Dict observations: DictReplayBuffer), with the logits cache
         buffer_class = DictLogitsReplayBuffer if isinstance(self.observation_space, spaces.Dict) else LogitsReplayBuffer
         if self.replay_buffer_class is None:
@@ -316,8 +330,10 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         assert isinstance(replay_buffer, LogitsCache)
+        # stale until its logits are written: an interrupt between the add and the submission leaves no zeros
+        replay_buffer.stale_rows.add(replay_buffer.pos)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         # xi of the next states: the logits of new_obs serve both the buffer and the next action
         ended = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
         terminal = stack_observations([infos[i]["terminal_observation"] for i in ended]) if ended else None
@@ -482,6 +498,16 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         if reset_num_timesteps:  # iterations count from step 0 again
             self._iteration_start = 0
             self._next_policy_update = self.learning_starts + self.policy_update_interval
+        end = total_timesteps if reset_num_timesteps else self.num_timesteps + total_timesteps
+        if self._n_policy_updates == 0 and end < self._next_policy_update:
+            warnings.warn(
+                f"StaQ: learn({total_timesteps}) ends at step {end}, before the first policy update (step "
+                f"{self._next_policy_update} = learning_starts={self.learning_starts} + policy_update_interval="
+                f"{self.policy_update_interval}): the policy stays uniform. Give a budget above "
+                f"{self._next_policy_update}, or a shorter policy_update_interval",
+                UserWarning,
+                stacklevel=3,
+            )
         self._acting.forget()  # the environment may be reset
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 

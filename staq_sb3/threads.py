@@ -406,6 +406,10 @@ class ActingPipeline:
         self.__init__()  # type: ignore[misc]
 
 
+_LEARNING = threading.Lock()
+"""Makes "is this model in learn()?" and "now it is" one step."""
+
+
 class WorkerScheduling:
     """Mixin of :class:`~staq_sb3.staq.StaQ`: the acting pipeline (``_acting``) and when its worker thread runs.
 
@@ -425,13 +429,14 @@ class WorkerScheduling:
     verbose: int
     num_timesteps: int
     learning_starts: int
-    _UNSAVED = ("_acting", "_tuner", "_last_decision", "_main_threads")
+    _UNSAVED = ("_acting", "_tuner", "_last_decision", "_main_threads", "_learning_in")
 
     def _new_worker_state(self) -> None:
         self._acting = ActingPipeline()  # the worker thread and what it computes
         self._tuner = OverlapTuner()  # the worker's auto setting
         self._last_decision: tuple[int, bool, float, float] | None = None
         self._main_threads: MainThreads | None = None
+        self._learning_in: int | None = None  # the thread running learn(), if any
 
     def _worker_in_use(self) -> bool:
         return overlap_enabled(self.overlap_acting, self.device, self._tuner) or overlap_enabled(
@@ -439,12 +444,21 @@ class WorkerScheduling:
         )
 
     def learn(self, *args: Any, **kwargs: Any) -> Any:
+        with _LEARNING:  # one learn() at a time: a second one (another thread, a callback) is refused
+            running = getattr(self, "_learning_in", None)
+            if running is not None:
+                raise RuntimeError(
+                    f"{type(self).__name__}.learn() is already running (thread {running}): one model trains in one "
+                    "learn() at a time; wait for it, or train a copy (copy.deepcopy(model)) in the other thread"
+                )
+            self._learning_in = threading.get_ident()
         try:
             with threads_beside_worker(self._worker_in_use()) as self._main_threads:
                 return super().learn(*args, **kwargs)  # type: ignore[misc]
         finally:
             self._acting.join()
             self._main_threads = None
+            self._learning_in = None
 
     def _on_step(self) -> None:
         """After every environment step: the worker's auto setting is timed and decided."""
@@ -469,7 +483,7 @@ class WorkerScheduling:
     def __getstate__(self) -> dict[str, Any]:
         # A pending result cannot be pickled (copy.deepcopy, pickle.dumps); the pipeline copies as a new one
         self._acting.join()
-        return self.__dict__.copy()
+        return {**self.__dict__, "_learning_in": None, "_main_threads": None}  # a copy is not learning
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), *self._UNSAVED]  # type: ignore[misc]

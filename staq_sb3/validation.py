@@ -296,9 +296,46 @@ def validated(rules: dict[str, Rule], relations: Callable[[dict[str, Any]], None
 
 
 def check_discrete_action_space(algorithm: str, action_space: spaces.Space, min_actions: int = 1) -> None:
-    """Refuse anything but a ``Discrete`` space of at least ``min_actions`` actions (:class:`UnsupportedSpaceError`)."""
+    """Refuse anything but a ``Discrete`` space of at least ``min_actions`` actions starting at 0
+    (:class:`UnsupportedSpaceError`)."""
     if not isinstance(action_space, spaces.Discrete) or action_space.n < min_actions:
         raise UnsupportedSpaceError(
             f"action_space={action_space} is invalid: {algorithm} needs a Discrete action space of >= {min_actions} "
             "actions; for a continuous control task, discretise it (e.g. staq_sb3.envs.DiscretizedActionWrapper)"
         )
+    if int(action_space.start) != 0:
+        raise UnsupportedSpaceError(
+            f"action_space={action_space} is invalid: {algorithm} indexes actions from 0, this space starts at "
+            f"{int(action_space.start)}; shift it with a gymnasium ActionWrapper (action + {int(action_space.start)})"
+        )
+
+
+def check_mirror_descent_weights(eta: float, tau_bar: float, n_actions: int, memory_size: int, corrected: bool) -> None:
+    """Refuse (``ValueError``) a KL weight and an entropy weight whose mirror-descent step cannot be computed: the
+    pushed network's weight ``alpha / (1 - beta^M)`` (or ``alpha``) must be a finite float32 number, with
+    ``alpha = 1 / (eta + tau)``, ``beta = eta / (eta + tau)``, ``tau = tau_bar / log(n_actions)`` at its smallest.
+    ``eta`` far above ``tau`` rounds ``beta`` to 1 (``1 - beta^M = 0``); a tiny ``eta + tau`` overflows ``alpha``."""
+    tau = tau_bar / math.log(n_actions)
+    alpha = 1.0 / (eta + tau) if eta + tau > 0 else math.inf
+    beta = eta / (eta + tau) if eta + tau > 0 else 0.0
+    weight = alpha
+    if corrected:
+        gap = 1.0 - beta**memory_size
+        weight = alpha / gap if gap > 0 else math.inf
+    if math.isfinite(weight) and weight < float(np.finfo(np.float32).max):
+        return
+    if corrected and beta == 1.0:
+        raise invalid(
+            "kl_weight",
+            eta,
+            f"beta = eta / (eta + tau) rounds to 1 with the smallest entropy weight tau = {tau:.3g} "
+            f"(min(ent_weight_initial, ent_weight_final) / log({n_actions})), and the weight-corrected update divides "
+            f"by 1 - beta^M = 0: expected kl_weight <= {1e12 * tau:.3g} (1e12 tau)",
+        )
+    raise invalid(
+        "ent_weight_final" if eta == 0 else "kl_weight",
+        tau_bar if eta == 0 else eta,
+        f"the pushed network's weight 1 / ((eta + tau) (1 - beta^M)) = {weight:.3g} is beyond float32 (eta = {eta:g}, "
+        f"tau = {tau:.3g}): expected kl_weight + tau >= {10 / float(np.finfo(np.float32).max):.3g}, e.g. "
+        "ent_weight_initial and ent_weight_final >= 1e-6",
+    )

@@ -49,7 +49,7 @@ an id the study does not have is refused with the study's valid ids.
 The training budget ``-n`` bounds the sampled ``policy_update_interval``: StaQ's first policy
 update comes ``learning_starts + policy_update_interval`` steps into training, so the sampler
 clamps the interval's range to at most ``n_timesteps - learning_starts`` (with a warning) and
-refuses a budget that leaves no room for any update (see :func:`sample_staq_params`).
+warns when a budget leaves no room for any update (see :func:`sample_staq_params`).
 
 This module imports neither rl_zoo3 nor optuna at import time.
 """
