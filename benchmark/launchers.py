@@ -522,9 +522,21 @@ def execute_job(
         return _run_in(job, directory, ctx, lock, cancel)
 
 
-def _resume_refusal(record: dict[str, Any], current: dict[str, Any], conf_sha256: str | None) -> str | None:
+def _threads_of(command: list[str] | None) -> str | None:
+    if not command or "--num-threads" not in command:
+        return None
+    return command[command.index("--num-threads") + 1]
+
+
+def _resume_refusal(
+    record: dict[str, Any], current: dict[str, Any], conf_sha256: str | None, command: list[str]
+) -> str | None:
     """Why a job's checkpoint may not be resumed by this code (None: it may): a resume continues one run, under
-    the commit and configuration file that started it."""
+    the commit, configuration file and thread count that started it."""
+    if _threads_of(record.get("command")) != _threads_of(command):
+        return (
+            f"it ran with --num-threads {_threads_of(record.get('command'))}, this runner gives {_threads_of(command)}"
+        )
     started = record.get("source") or {}
     if started.get("commit") is None or current.get("commit") is None:
         return "the commit that started it or this code's is unknown (not a git checkout)"
@@ -558,13 +570,17 @@ def _run_in(
         record: dict[str, Any] = json.loads((directory / JOB_JSON).read_text())
         latest = latest_job_checkpoint(directory)
         assert latest is not None
-        refusal = _resume_refusal(record, source, conf_sha256)
+        refusal = _resume_refusal(record, source, conf_sha256, command)
         if refusal is not None:
             message = (
-                f"resume refused: {refusal}. Run it under the code that started it, or remove "
+                f"resume refused: {refusal}. Run it as it was started (a clone pinned at its commit), or remove "
                 f"{directory / CHECKPOINT_DIR} to start it again from step 0"
             )
-            _write_failed(directory, record, None, 0.0, message)
+            try:  # the stopped attempt's time stays on record for the resume that will come
+                stopped = float(json.loads((directory / FAILED).read_text()).get("wall_time_s", 0.0))
+            except (OSError, ValueError, AttributeError):
+                stopped = 0.0
+            _write_failed(directory, record, None, stopped, message)
             return Outcome(job, "failed", 0.0, None, message)
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
         if (directory / "zoo").exists():  # the resumed zoo process writes the same folders anew, whole
@@ -586,7 +602,11 @@ def _run_in(
         }
         record["resumes"] = [*record.get("resumes", []), resume_entry]
         log_mode = "ab"
+        before_machine, now_machine = (record.get("machine") or {}), resume_entry["machine"]
+        moved = {k: (before_machine.get(k), now_machine.get(k)) for k in ("cpu", "cpu_flags", "versions")}
+        moved = {k: v for k, v in moved.items() if v[0] != v[1]}
     else:
+        moved = {}
         record = {
             "job": job.identity(),
             "command": command,
@@ -608,6 +628,8 @@ def _run_in(
     with open(directory / "stdout.log", log_mode) as out, open(directory / "stderr.log", log_mode) as err:
         if resume:
             err.write(f"benchmark.run: resuming from {CHECKPOINT_DIR}/{latest[0].name} at {_utc_now()}\n".encode())
+            if moved:  # a valid continuation, not bit for bit the uninterrupted run
+                err.write(f"benchmark.run: the job started on another machine or packages: {moved}\n".encode())
             err.flush()
         proc = subprocess.Popen(
             command,
@@ -633,7 +655,7 @@ def _run_in(
                     status, message = "interrupted", "interrupted by the runner"
                     break
                 if ctx.timeout_s is not None and time.monotonic() - start > ctx.timeout_s:
-                    _kill(proc)
+                    _kill(proc, grace)
                     message = f"timed out after {ctx.timeout_s:g} s"
                     break
         except BaseException:  # KeyboardInterrupt, Ray cancellation: never leave the process behind

@@ -147,6 +147,13 @@ FULL_STACK_OVERRIDES: dict[str, dict[str, str]] = {
     # StaQ (M=300, every other setting the paper's): a policy update every 800 steps instead of 5000, so that the
     # stack is full from 800 * 300 + learning_starts = 240K + learning_starts steps, the last 60% of a 600K run
     "staq": {"policy_update_interval": "800"},
+    # DQN and M-DQN (their paper configurations): the 20K-step epsilon decay of the paper's Table 8, which the
+    # yml writes as a fraction of 5M steps (0.004) and RL-Zoo applies to -n (0.004 of 600K would be 2.4K steps)
+    "dqn": {"exploration_fraction": "20000/600000"},
+    "mdqn": {"exploration_fraction": "20000/600000"},
+}
+PAPER_ACROBOT_LONG_OVERRIDES: dict[str, dict[str, str]] = {
+    "dqn": {"exploration_fraction": "20000/2000000"},  # the paper's 20K-step decay at -n 2M (see above)
 }
 
 PRESETS: dict[str, Preset] = {
@@ -221,6 +228,7 @@ PRESETS: dict[str, Preset] = {
             steps=2_000_000,
             eval_freq=10_000,
             eval_episodes=10,
+            overrides=PAPER_ACROBOT_LONG_OVERRIDES,
         ),
         Preset(
             name="paper",

@@ -55,6 +55,7 @@ from benchmark.launchers import (
     describe_holder,
     is_complete,
     job_dir,
+    latest_job_checkpoint,
     lock_note,
     make_launcher,
     out_dir_problem,
@@ -282,8 +283,12 @@ def _run_locked(
 ) -> tuple[list[Outcome], list[Job]]:
     complete = [job for job in jobs if is_complete(out, job)]
     todo = [job for job in jobs if not is_complete(out, job)]
-    if skip_failed:
-        todo = [job for job in todo if not (job_dir(out, job) / FAILED).is_file()]
+    if skip_failed:  # a stopped job with a checkpoint is resumed, not skipped
+        todo = [
+            job
+            for job in todo
+            if not (job_dir(out, job) / FAILED).is_file() or latest_job_checkpoint(job_dir(out, job)) is not None
+        ]
     with open(out / "invocations.jsonl", "a") as f:
         invocation = {
             "time": datetime.now(UTC).isoformat(),

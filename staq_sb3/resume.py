@@ -78,7 +78,13 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EventCallback, ProgressBarCallback
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    EvalCallback,
+    EventCallback,
+    ProgressBarCallback,
+)
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, JSONOutputFormat
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -108,9 +114,12 @@ _MODEL_KEEP = (
     "_total_timesteps",
     "verbose",
     "tensorboard_log",
+    "overlap_acting",
+    "overlap_targets",
 )
 """Saved model attributes not restored: spaces (their generators are), the device, this ``learn()``'s budget,
-wall-clock bookkeeping and what only changes printing."""
+wall-clock bookkeeping, what only changes printing, and StaQ's worker settings (when things are computed, not
+what)."""
 _UNCHECKED_ARGUMENTS = (
     "self",
     "env",
@@ -123,7 +132,7 @@ _UNCHECKED_ARGUMENTS = (
     "overlap_targets",
 )
 """Constructor arguments a resume may change: none of them changes what the run computes after the restore
-(StaQ's worker settings, ``overlap_*``, are not saved at all)."""
+(StaQ's worker settings, ``overlap_*``, keep the resumed process's values)."""
 
 
 class Preempted(SystemExit):
@@ -352,7 +361,8 @@ def capture_vec_env(venv: VecEnv, where: str, env_state: str = "exact") -> dict[
     """
     wrappers: list[Any] = []
     while isinstance(venv, VecEnvWrapper):
-        wrappers.append((type(venv).__qualname__, _capture_object(venv, f"{where}[{type(venv).__name__}]", ("venv",))))
+        name = f"{where}[{type(venv).__name__}]"
+        wrappers.append((type(venv).__qualname__, _capture_object(venv, name, ("venv", "class_attributes"))))
         venv = venv.venv
     if not isinstance(venv, DummyVecEnv):
         raise UncapturableState(
@@ -441,7 +451,7 @@ class _SignalLatch:
         self._previous.clear()
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.caught == signum:  # asked twice: stop now, without a checkpoint
+        if self.caught == signum or not _in_learn(frame):  # asked twice, or learn() is over (it raised): act now
             self.uninstall()
             signal.raise_signal(signum)
             return
@@ -452,6 +462,16 @@ class _SignalLatch:
             file=sys.stderr,
             flush=True,
         )
+
+
+def _in_learn(frame: FrameType | None) -> bool:
+    """Whether an off-policy ``learn()`` is on the stack of ``frame`` (the main thread's, at a signal)."""
+    code = OffPolicyAlgorithm.learn.__code__
+    while frame is not None:
+        if frame.f_code is code:
+            return True
+        frame = frame.f_back
+    return False
 
 
 # -- the checkpoint folder ---------------------------------------------------------------------------------
@@ -477,6 +497,31 @@ def latest_checkpoint(path: str | os.PathLike[str]) -> Path | None:
 def read_meta(checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
     """A checkpoint's ``meta.json``: ``num_timesteps``, ``algorithm``, ``bytes``, versions, ``written_at``."""
     return json.loads((Path(checkpoint) / META_FILE).read_text())
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _damage(checkpoint: Path) -> str | None:
+    """What is wrong with a checkpoint's files (a missing one, another size or SHA-256 than written), or None."""
+    try:
+        meta = read_meta(checkpoint)
+    except (OSError, ValueError) as error:
+        return f"meta.json unreadable: {error}"
+    for name, entry in (meta.get("files") or {}).items():
+        file = checkpoint / name
+        if not file.is_file():
+            return f"{name} is missing"
+        if file.stat().st_size != entry["bytes"] or _sha256(file) != entry["sha256"]:
+            return f"{name} is not the file written (size or SHA-256)"
+    return None
 
 
 def _fsync_tree(folder: Path) -> None:
@@ -551,10 +596,17 @@ class ResumableCheckpoint(BaseCallback):
         root = self.locals.get("callback")
         self._root = root if isinstance(root, BaseCallback) else self
         self._ended = False
-        checkpoint = latest_checkpoint(self.path)
-        if checkpoint is not None:
-            self._restore(checkpoint)
+        for leftover in self.path.glob(".tmp-*") if self.path.is_dir() else ():  # a write that was killed
+            shutil.rmtree(leftover, ignore_errors=True)
+        for checkpoint in reversed(list_checkpoints(self.path)):
+            problem = _damage(checkpoint)
+            if problem is None:
+                self._restore(checkpoint)
+                break
+            print(f"staq_sb3: resume: {checkpoint} is damaged ({problem}); trying the one before", file=sys.stderr)
         self._last_step, self._last_time = self.model.num_timesteps, time.monotonic()
+        self._latch.uninstall()
+        self._latch.caught = None
         self._latch.install()
 
     def _on_rollout_start(self) -> None:
@@ -581,8 +633,13 @@ class ResumableCheckpoint(BaseCallback):
             return
         self._ended = True
         self._latch.uninstall()
-        if self.save_on_end and self.model.num_timesteps != self._last_step:
-            self.save()
+        signum, self._latch.caught = self._latch.caught, None
+        if (self.save_on_end or signum is not None) and self.model.num_timesteps != self._last_step:
+            written = self.save()
+        else:
+            written = latest_checkpoint(self.path)
+        if signum is not None:  # it came at the last step: the run is complete, and was asked to stop
+            raise Preempted(signum, written or self.path, self.model.num_timesteps)
 
     # -- writing -------------------------------------------------------------------------------------------
     def save(self) -> Path:
@@ -598,8 +655,10 @@ class ResumableCheckpoint(BaseCallback):
             model.save_replay_buffer(tmp / BUFFER_FILE)
             with open(tmp / STATE_FILE, "wb") as f:
                 pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
-            size = sum(file.stat().st_size for file in tmp.iterdir())
+            files = {file.name: {"bytes": file.stat().st_size, "sha256": _sha256(file)} for file in tmp.iterdir()}
+            size = sum(entry["bytes"] for entry in files.values())
             meta = {
+                "files": files,
                 "format": FORMAT_VERSION,
                 "num_timesteps": int(model.num_timesteps),
                 "algorithm": type(model).__qualname__,
@@ -676,6 +735,12 @@ class ResumableCheckpoint(BaseCallback):
             raise ValueError(f"{checkpoint} is a checkpoint of format {meta.get('format')}, not {FORMAT_VERSION}")
         if meta.get("algorithm") != type(model).__qualname__:
             raise ValueError(f"{checkpoint} holds a {meta.get('algorithm')}, not a {type(model).__qualname__}")
+        if meta.get("versions") != _versions():
+            print(
+                f"staq_sb3: resume: {checkpoint} was written under {meta.get('versions')}, this process runs "
+                f"{_versions()}: the continuation is a valid run, but not bit for bit the uninterrupted one",
+                file=sys.stderr,
+            )
         data, params, _ = load_from_zip_file(checkpoint / MODEL_FILE, device=model.device)
         assert data is not None
         _check_same_configuration(model, data, checkpoint)
@@ -713,6 +778,17 @@ class ResumableCheckpoint(BaseCallback):
                 setattr(cb, name, copy.deepcopy(value))
             for name, env_state in entry["envs"].items():
                 restore_vec_env(getattr(cb, name), env_state, f"{type(cb).__name__}.{name}")
+            if isinstance(cb, EvalCallback) and cb.log_path is not None and cb.evaluations_timesteps:
+                # as EvalCallback writes it: a run resumed after its last evaluation still has the file
+                extra = {"successes": cb.evaluations_successes} if cb.evaluations_successes else {}
+                os.makedirs(os.path.dirname(cb.log_path) or ".", exist_ok=True)
+                np.savez(
+                    cb.log_path,
+                    timesteps=cb.evaluations_timesteps,
+                    results=cb.evaluations_results,
+                    ep_lengths=cb.evaluations_length,
+                    **extra,
+                )
         _set_space_state(model.action_space, state["spaces"]["action"])
         _set_space_state(model.observation_space, state["spaces"]["observation"])
         logger = model.logger
@@ -758,7 +834,8 @@ def _check_same_configuration(model: Any, data: dict[str, Any], checkpoint: Path
     for name in names:
         if name in data and hasattr(model, name):
             saved, current = data[name], getattr(model, name)
-            if _is_plain(saved) and _is_plain(current) and repr(saved) != repr(current):
+            comparable = (_is_plain(saved) and _is_plain(current)) or " at 0x" not in repr(saved) + repr(current)
+            if comparable and repr(saved) != repr(current):
                 differences.append(f"{name}={current!r} (the checkpoint's: {saved!r})")
     if getattr(model, "n_envs", None) != data.get("n_envs"):
         differences.append(f"n_envs={model.n_envs} (the checkpoint's: {data.get('n_envs')})")

@@ -107,7 +107,11 @@ def check_stack_fits(capacity: int, per_network: int, dtype: str) -> None:
 def check_representable(name: str, tensor: th.Tensor, dtype: th.dtype) -> None:
     """Refuse (``ValueError``) a finite tensor that ``dtype`` (a half stack's) would turn inf: naming the tensor,
     its largest magnitude, the dtype and what to use instead. Nothing is written."""
-    if not tensor.is_floating_point() or not dtype.is_floating_point or th.finfo(dtype).max >= th.finfo(tensor.dtype).max:
+    if (
+        not tensor.is_floating_point()
+        or not dtype.is_floating_point
+        or th.finfo(dtype).max >= th.finfo(tensor.dtype).max
+    ):
         return
     finite = tensor[th.isfinite(tensor)]
     if finite.numel() == 0:
@@ -448,7 +452,8 @@ class QStack(nn.Module):
         self._transposed = frozenset(linear_weights)
         tensors = list(itertools.chain(template.named_parameters(), template.named_buffers()))
         per_network = sum(
-            t.numel() * (STACK_DTYPES[dtype].itemsize if t.is_floating_point() else t.element_size()) for _, t in tensors
+            t.numel() * (STACK_DTYPES[dtype].itemsize if t.is_floating_point() else t.element_size())
+            for _, t in tensors
         )
         check_stack_fits(capacity, per_network, dtype)
         for name, t in tensors:

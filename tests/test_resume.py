@@ -350,3 +350,108 @@ def test_stdout_of_a_job_is_rewound_to_the_checkpoint(tmp_path: Path) -> None:
 
     assert masked(tmp_path / "job.log") == masked(tmp_path / "whole.log")
     assert (tmp_path / "job.log").read_text().count("banner of this process") == 1
+
+
+# -- what the review of the first version found --------------------------------------------------------------
+def _wrapped_dqn(folder: Path, **checkpoint: Any) -> tuple[Any, list]:
+    from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
+
+    env = VecNormalize(VecFrameStack(make_vec_env("CartPole-v1", n_envs=1, seed=3), n_stack=2))
+    evaluation = EvalCallback(
+        VecNormalize(VecFrameStack(make_vec_env("CartPole-v1", n_envs=1, seed=100), n_stack=2), training=False),
+        eval_freq=EVAL_FREQ,
+        n_eval_episodes=2,
+        log_path=str(folder / "eval"),
+        verbose=0,
+    )
+    model = DQN("MlpPolicy", env, seed=3, **DQN_LIKE)
+    model.set_logger(configure(str(folder / "log"), ["csv"]))
+    options = {"every_steps": 700, "every_seconds": 0, "verbose": 0, **checkpoint}
+    return model, [ResumableCheckpoint(folder / "checkpoints", **options), evaluation, _SignalAt()]
+
+
+def test_vec_env_wrappers_are_checkpointed_and_resume_exactly(tmp_path: Path) -> None:
+    """VecNormalize (moving statistics) over VecFrameStack, for training and evaluation (as SB3 orders them)."""
+    runs = []
+    for folder, stop in (("a", None), ("b", 1_234), ("b", None)):
+        STOP.update(step=stop)
+        model, callbacks = _wrapped_dqn(tmp_path / folder)
+        try:
+            model.learn(STEPS, callback=callbacks, log_interval=1)
+        except Preempted:
+            continue
+        runs.append((model, callbacks[1]))
+    _assert_same_run(runs[0], runs[1], tmp_path / "a", tmp_path / "b")
+    norm_a, norm_b = runs[0][0].get_vec_normalize_env(), runs[1][0].get_vec_normalize_env()
+    np.testing.assert_array_equal(norm_a.obs_rms.mean, norm_b.obs_rms.mean)
+
+
+def test_a_resume_after_the_last_evaluation_still_writes_the_evaluations(tmp_path: Path) -> None:
+    """RL-Zoo gives the resumed process a new folder: the evaluations are written there at the resume, even when
+    no evaluation falls due after it."""
+    STOP.update(step=1_234)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    with pytest.raises(Preempted):
+        model.learn(1_300, callback=callbacks)
+    STOP.update(step=None)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    callbacks[1].log_path = str(tmp_path / "new-folder" / "evaluations")
+    model.learn(1_300, callback=callbacks)
+    saved = np.load(tmp_path / "new-folder" / "evaluations.npz")
+    assert saved["timesteps"].tolist() == [400, 800, 1_200]
+
+
+def test_a_signal_at_the_last_step_writes_a_final_checkpoint_and_stops(tmp_path: Path) -> None:
+    STOP.update(step=1_000)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    with pytest.raises(Preempted) as stopped:
+        model.learn(1_000, callback=callbacks)
+    assert stopped.value.num_timesteps == 1_000
+    assert read_meta(latest_checkpoint(tmp_path / "checkpoints"))["num_timesteps"] == 1_000
+    STOP.update(step=None)
+    again, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    again.learn(1_000, callback=callbacks)  # nothing left to run
+    assert again.num_timesteps == 1_000 and len(callbacks[1].evaluations_timesteps) == 2
+
+
+def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    STOP.update(step=1_234)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    with pytest.raises(Preempted):
+        model.learn(STEPS, callback=callbacks)
+    newest = latest_checkpoint(tmp_path / "checkpoints")
+    (newest / "state.pkl").write_bytes((newest / "state.pkl").read_bytes()[:100])  # truncated
+    (tmp_path / "checkpoints" / ".tmp-killed").mkdir()  # a write that was killed
+    STOP.update(step=None)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    model.learn(STEPS, callback=callbacks)
+    assert callbacks[0].resumed_from.name == "step-000000000700"
+    assert "state.pkl is not the file written" in capsys.readouterr().err
+    assert not (tmp_path / "checkpoints" / ".tmp-killed").exists()
+
+
+def test_one_callback_serves_two_learns_and_signals_after_learn_act_as_usual(tmp_path: Path) -> None:
+    STOP.update(step=500)
+    model, callbacks = _make("staq", "CartPole-v1", tmp_path)
+    with pytest.raises(Preempted):
+        model.learn(STEPS, callback=callbacks)
+    STOP.update(step=None)
+    model.learn(1_000, callback=callbacks)  # the same callback: resumes at 500, no stale signal
+    assert model.num_timesteps == 1_000
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the latch is gone after learn()
+    with pytest.raises(KeyboardInterrupt):
+        signal.raise_signal(signal.SIGINT)
+
+
+def test_the_runner_refuses_a_resume_with_other_threads() -> None:
+    from benchmark.launchers import _resume_refusal
+
+    source = {"commit": "a" * 40, "dirty": False}
+    record = {"source": source, "conf_sha256": "x", "command": ["python", "--num-threads", "1"]}
+    assert _resume_refusal(record, source, "x", ["python", "--num-threads", "1"]) is None
+    assert "--num-threads 1, this runner gives 2" in _resume_refusal(
+        record, source, "x", ["python", "--num-threads", "2"]
+    )
+    assert "configuration file changed" in _resume_refusal(record, source, "y", ["python", "--num-threads", "1"])
