@@ -255,7 +255,7 @@ def expand_grid(
 def env_unavailable_reason(env_id: str) -> str | None:
     """Why ``env_id`` cannot run in this Python environment (missing optional package), or ``None``.
 
-    Only the optional dependencies of the paper's suite are checked (Box2D, MuJoCo, MinAtar).
+    Only the optional dependencies of the paper's suite and Atari are checked (Box2D, MuJoCo, MinAtar, ale-py).
     """
     needs: list[tuple[str, str]] = []
     if env_id.startswith(("LunarLander", "BipedalWalker", "CarRacing")):
@@ -264,6 +264,8 @@ def env_unavailable_reason(env_id: str) -> str | None:
         needs.append(("mujoco", "mujoco (pip install mujoco)"))
     if env_id.startswith("MinAtar/"):
         needs.append(("minatar", "minatar (pip install minatar)"))
+    if env_id.startswith("ALE/"):
+        needs.append(("ale_py", "ale-py (pip install -e '.[atari]')"))
     for module, package in needs:
         if importlib.util.find_spec(module) is None:
             return f"{env_id} needs {package}, which is not installed"

@@ -124,10 +124,12 @@ class LogitsCache:
         self.stale_rows.discard(row)
 
     def begin_row(self, row: int) -> None:
-        """``row``'s logits are being computed elsewhere: a read of that row waits for :meth:`finish_row`."""
+        """``row``'s logits are being computed elsewhere: a read of that row waits for :meth:`finish_row` (no longer
+        stale: :meth:`fail_row` marks it so again if the computation fails)."""
         self.wait_for_rows()
         self._writing, self._row_error = row, None
         self._row_ready.clear()
+        self.stale_rows.discard(row)
 
     def finish_row(self, row: int, logits: th.Tensor) -> None:
         """Write the logits of the row marked by :meth:`begin_row` (from any thread) and release its readers."""

@@ -14,7 +14,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import LinearSchedule
 
 from staq_sb3.buffers import DictLogitsReplayBuffer, LogitsCache, LogitsReplayBuffer, LogitsReplayBufferSamples
@@ -249,12 +249,16 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         check_discrete_action_space("StaQ", self.action_space, min_actions=2)
+        used = (
+            [self.ent_weight_final] if self.ent_decay_steps == 0 else [self.ent_weight_initial, self.ent_weight_final]
+        )
         check_mirror_descent_weights(
             self.kl_weight,
-            min(self.ent_weight_initial, self.ent_weight_final),
+            min(used),
             int(self.action_space.n),
             self.memory_size,
             self.weight_correction,
+            "ent_weight_final" if min(used) == self.ent_weight_final else "ent_weight_initial",
         )
         # SB3's choice of buffer (Dict observations: DictReplayBuffer), with the logits cache
         buffer_class = DictLogitsReplayBuffer if isinstance(self.observation_space, spaces.Dict) else LogitsReplayBuffer
@@ -498,7 +502,11 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
         if reset_num_timesteps:  # iterations count from step 0 again
             self._iteration_start = 0
             self._next_policy_update = self.learning_starts + self.policy_update_interval
-        end = total_timesteps if reset_num_timesteps else self.num_timesteps + total_timesteps
+        start = 0 if reset_num_timesteps else self.num_timesteps
+        end = start + total_timesteps
+        if self.train_freq.unit == TrainFrequencyUnit.STEP:  # learn() stops after the rollout that reaches end
+            per_rollout = self.n_envs * self.train_freq.frequency
+            end = start + -(-total_timesteps // per_rollout) * per_rollout
         if self._n_policy_updates == 0 and end < self._next_policy_update:
             warnings.warn(
                 f"StaQ: learn({total_timesteps}) ends at step {end}, before the first policy update (step "
@@ -506,7 +514,7 @@ class StaQ(WorkerScheduling, CacheUpkeep, DataGuards, OffPolicyAlgorithm):
                 f"{self.policy_update_interval}): the policy stays uniform. Give a budget above "
                 f"{self._next_policy_update}, or a shorter policy_update_interval",
                 UserWarning,
-                stacklevel=3,
+                stacklevel=5,  # the caller of StaQ.learn (through WorkerScheduling's and SB3's learn)
             )
         self._acting.forget()  # the environment may be reset
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)

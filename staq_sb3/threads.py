@@ -456,9 +456,11 @@ class WorkerScheduling:
             with threads_beside_worker(self._worker_in_use()) as self._main_threads:
                 return super().learn(*args, **kwargs)  # type: ignore[misc]
         finally:
-            self._acting.join()
-            self._main_threads = None
-            self._learning_in = None
+            try:
+                self._acting.join()  # may raise the worker's error: learn() is over all the same
+            finally:
+                self._main_threads = None
+                self._learning_in = None
 
     def _on_step(self) -> None:
         """After every environment step: the worker's auto setting is timed and decided."""

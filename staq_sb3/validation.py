@@ -310,7 +310,14 @@ def check_discrete_action_space(algorithm: str, action_space: spaces.Space, min_
         )
 
 
-def check_mirror_descent_weights(eta: float, tau_bar: float, n_actions: int, memory_size: int, corrected: bool) -> None:
+def check_mirror_descent_weights(
+    eta: float,
+    tau_bar: float,
+    n_actions: int,
+    memory_size: int,
+    corrected: bool,
+    tau_bar_name: str = "ent_weight_final",
+) -> None:
     """Refuse (``ValueError``) a KL weight and an entropy weight whose mirror-descent step cannot be computed: the
     pushed network's weight ``alpha / (1 - beta^M)`` (or ``alpha``) must be a finite float32 number, with
     ``alpha = 1 / (eta + tau)``, ``beta = eta / (eta + tau)``, ``tau = tau_bar / log(n_actions)`` at its smallest.
@@ -333,7 +340,7 @@ def check_mirror_descent_weights(eta: float, tau_bar: float, n_actions: int, mem
             f"by 1 - beta^M = 0: expected kl_weight <= {1e12 * tau:.3g} (1e12 tau)",
         )
     raise invalid(
-        "ent_weight_final" if eta == 0 else "kl_weight",
+        tau_bar_name if eta == 0 else "kl_weight",
         tau_bar if eta == 0 else eta,
         f"the pushed network's weight 1 / ((eta + tau) (1 - beta^M)) = {weight:.3g} is beyond float32 (eta = {eta:g}, "
         f"tau = {tau:.3g}): expected kl_weight + tau >= {10 / float(np.finfo(np.float32).max):.3g}, e.g. "

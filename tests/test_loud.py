@@ -271,3 +271,53 @@ def test_every_job_records_the_machine_that_ran_it() -> None:
     assert info["logical_cpus"] >= 1 and info["machine"] and info["python"]
     assert info["versions"]["torch"] == th.__version__.split("+")[0] or info["versions"]["torch"] == th.__version__
     assert isinstance(info["cpu"], str) or info["cpu"] is None
+
+
+# -- from the review of the above --------------------------------------------------------------------------------
+def test_learn_is_free_again_after_the_workers_last_pass_failed(monkeypatch: pytest.MonkeyPatch) -> None:
+    from staq_sb3 import threads
+
+    model = StaQ("MlpPolicy", "CartPole-v1", overlap_acting=True, overlap_targets=False, seed=0, **FAST)
+    original = threads.next_state_logits
+    calls = {"n": 0}
+
+    def failing(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 70:  # the pass of the last step, joined by learn()'s own clean-up
+            raise RuntimeError("the worker's pass failed")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(threads, "next_state_logits", failing)
+    with pytest.raises(RuntimeError, match="the worker's pass failed"):
+        model.learn(70)
+    monkeypatch.setattr(threads, "next_state_logits", original)
+    model.learn(40, reset_num_timesteps=False)  # not "already running"
+    assert model.num_timesteps == 110
+
+
+def test_a_row_the_worker_is_writing_is_not_stale_unless_it_fails() -> None:
+    model = StaQ("MlpPolicy", "CartPole-v1", **FAST)
+    buffer = model.replay_buffer
+    buffer.stale_rows.add(0)  # as _store_transition marks it before the add
+    buffer.begin_row(0)
+    assert 0 not in buffer.stale_rows  # train()'s repair does not wait for the worker's row
+    buffer.fail_row(0, RuntimeError("interrupted"))
+    assert 0 in buffer.stale_rows
+
+
+def test_the_no_update_warning_names_the_callers_line_and_counts_the_last_rollout() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    model = StaQ("MlpPolicy", "CartPole-v1", **{**FAST, "policy_update_interval": 5000})
+    with pytest.warns(UserWarning, match="before the first policy update") as caught:
+        model.learn(100)
+    assert caught[0].filename == __file__
+    four = StaQ("MlpPolicy", make_vec_env("CartPole-v1", n_envs=4), **FAST)  # 149 steps end at 152 >= 150
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        four.learn(149)
+    assert four._n_policy_updates == 1
+
+
+def test_an_unused_initial_entropy_weight_is_not_checked() -> None:
+    StaQ("MlpPolicy", "CartPole-v1", **{**FAST, "ent_decay_steps": 0, "ent_weight_initial": 1e-39, "kl_weight": 0.0})
