@@ -522,6 +522,14 @@ def execute_job(
         return _run_in(job, directory, ctx, lock, cancel)
 
 
+def _recorded_wall_time(marker: Path) -> float:
+    """The ``wall_time_s`` a ``FAILED.json`` records (0 when there is none or it cannot be read)."""
+    try:
+        return float(json.loads(marker.read_text()).get("wall_time_s", 0.0))
+    except (OSError, ValueError, AttributeError):
+        return 0.0
+
+
 def _threads_of(command: list[str] | None) -> str | None:
     if not command or "--num-threads" not in command:
         return None
@@ -570,26 +578,19 @@ def _run_in(
         record: dict[str, Any] = json.loads((directory / JOB_JSON).read_text())
         latest = latest_job_checkpoint(directory)
         assert latest is not None
+        before = _recorded_wall_time(directory / FAILED)  # the stopped attempt's, kept on record
         refusal = _resume_refusal(record, source, conf_sha256, command)
         if refusal is not None:
             message = (
                 f"resume refused: {refusal}. Run it as it was started (a clone pinned at its commit), or remove "
                 f"{directory / CHECKPOINT_DIR} to start it again from step 0"
             )
-            try:  # the stopped attempt's time stays on record for the resume that will come
-                stopped = float(json.loads((directory / FAILED).read_text()).get("wall_time_s", 0.0))
-            except (OSError, ValueError, AttributeError):
-                stopped = 0.0
-            _write_failed(directory, record, None, stopped, message)
+            _write_failed(directory, record, None, before, message)  # for the resume that will come
             return Outcome(job, "failed", 0.0, None, message)
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
         if (directory / "zoo").exists():  # the resumed zoo process writes the same folders anew, whole
             (directory / "resumed" / stamp).mkdir(parents=True)
             shutil.move(str(directory / "zoo"), str(directory / "resumed" / stamp / "zoo"))
-        try:  # the time the stopped attempt ran (from its marker, when it left one)
-            before = float(json.loads((directory / FAILED).read_text()).get("wall_time_s", 0.0))
-        except (OSError, ValueError, AttributeError):
-            before = 0.0
         (directory / FAILED).unlink(missing_ok=True)
         record["command"] = command
         resume_entry = {

@@ -583,6 +583,7 @@ class ResumableCheckpoint(BaseCallback):
         self._latch = _SignalLatch(tuple(signals))
         self._root: BaseCallback | None = None
         self._last_step = 0
+        self._written: tuple[int, Path] | None = None  # the step and folder of the checkpoint written or resumed last
         self._last_time = time.monotonic()
         self._ended = False
 
@@ -615,9 +616,8 @@ class ResumableCheckpoint(BaseCallback):
         due_time = self.every_seconds and time.monotonic() - self._last_time >= self.every_seconds
         if signum is None and not (due_steps or due_time):
             return
-        latest = latest_checkpoint(self.path)
-        if latest is not None and read_meta(latest)["num_timesteps"] == self.model.num_timesteps:
-            written = latest  # this step's checkpoint exists (just written, or just resumed from)
+        if self._written is not None and self._written[0] == self.model.num_timesteps:
+            written = self._written[1]  # this step's checkpoint exists (just written, or just resumed from)
             self._last_step, self._last_time = self.model.num_timesteps, time.monotonic()
         else:
             written = self.save()
@@ -637,7 +637,7 @@ class ResumableCheckpoint(BaseCallback):
         if (self.save_on_end or signum is not None) and self.model.num_timesteps != self._last_step:
             written = self.save()
         else:
-            written = latest_checkpoint(self.path)
+            written = self._written[1] if self._written is not None else None
         if signum is not None:  # it came at the last step: the run is complete, and was asked to stop
             raise Preempted(signum, written or self.path, self.model.num_timesteps)
 
@@ -677,6 +677,7 @@ class ResumableCheckpoint(BaseCallback):
         for old in list_checkpoints(self.path)[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
         self._last_step, self._last_time = model.num_timesteps, time.monotonic()
+        self._written = (model.num_timesteps, target)
         if self.verbose >= 1:
             print(
                 f"staq_sb3: checkpoint at step {model.num_timesteps}: {target} ({size / 1e6:.1f} MB)", file=sys.stderr
@@ -820,6 +821,7 @@ class ResumableCheckpoint(BaseCallback):
         if rng["cuda"] is not None and th.cuda.is_available():
             th.cuda.set_rng_state_all(rng["cuda"])
         self.resumed_from = checkpoint
+        self._written = (model.num_timesteps, checkpoint)
         if self.verbose >= 1:
             print(f"staq_sb3: resumed from {checkpoint} at step {model.num_timesteps}", file=sys.stderr, flush=True)
 
